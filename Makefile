@@ -1,0 +1,43 @@
+# tasa-data: every target builds its own virtual environment (.venv) when it is missing or stale.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export HF_HUB_OFFLINE := 1
+export HF_DATASETS_OFFLINE := 1
+export TOKENIZERS_PARALLELISM := false
+export PYTHONDONTWRITEBYTECODE := 1
+
+.PHONY: venv test test-fast lint format demo bench fuzz soak clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml tools/find-python.sh
+	@set -eo pipefail; \
+	if [ ! -x $(PY) ] || ! $(PY) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then \
+	  base=$$(tools/find-python.sh) || exit 1; \
+	  echo "creating $(VENV) with $$base"; \
+	  rm -rf $(VENV); "$$base" -m venv $(VENV); \
+	fi; \
+	$(PY) -m pip install -q --upgrade pip 2>&1 | { grep -v 'is ignored: it is neither' || true; }; \
+	echo "installing tasa-data and its dependencies (first time: torch arrives with lerobot, a few GB)"; \
+	$(PY) -m pip install -q -e '.[dev]' 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory' || true; }; \
+	$(PY) -c 'import tasa_data, lerobot' || { echo "install incomplete: see the pip output above"; exit 1; }; \
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not e2e"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check tasa_data tests benchmarks
+	$(VENV)/bin/ruff format --check tasa_data tests benchmarks
+
+format: $(STAMP)
+	$(VENV)/bin/ruff check --fix tasa_data tests benchmarks
+	$(VENV)/bin/ruff format tasa_data tests benchmarks
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info

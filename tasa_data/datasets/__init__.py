@@ -1,0 +1,1 @@
+"""Task catalogue (conditions, splits), dataset loaders to tensors, and dataset tools."""

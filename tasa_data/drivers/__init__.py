@@ -1,0 +1,1 @@
+"""Device drivers (Dynamixel leader, Allegro hand, XELA stream), each with one transport seam; no recording logic."""

@@ -1,0 +1,1 @@
+"""Evaluation: self-touch metrics, PCA of initial features, success tables, rollouts."""

@@ -1,0 +1,25 @@
+"""Logging set up once for every tasa-data command: one format, a level from `--log-level`."""
+
+from __future__ import annotations
+
+import logging
+
+LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+def setup_logging(level: str | int = "INFO") -> None:
+    """Configure the root logger once (idempotent); later calls only change the level."""
+    if isinstance(level, str):
+        name = level.upper()
+        if name not in LOG_LEVELS:
+            raise ValueError(f"unknown log level {level!r}; expected one of {', '.join(LOG_LEVELS)}")
+        level = getattr(logging, name)
+    root = logging.getLogger()
+    if not any(getattr(h, "_tasa", False) for h in root.handlers):
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%H:%M:%S"))
+        handler._tasa = True  # type: ignore[attr-defined]
+        root.addHandler(handler)
+    root.setLevel(level)
+    logging.getLogger("tasa_data").setLevel(level)

@@ -1,0 +1,1 @@
+"""TaSA self-touch and motion policies as LeRobot plugin policies, and tasa-train."""
