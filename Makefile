@@ -41,3 +41,6 @@ format: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
+
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py $(BENCH)

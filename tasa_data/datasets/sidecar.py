@@ -1,0 +1,195 @@
+"""The per-episode sidecar of a toolkit dataset: condition, split, outcome, rig, sync figures, baseline.
+
+It lives in the dataset's meta/ folder (`meta/tasa/episodes.jsonl`, one JSON object per episode, plus
+`meta/tasa/dataset.json` for the hand profile and format version). Stock lerobot tools leave it alone.
+Appends are fsynced; whole rewrites go through a temporary file and an atomic rename, so a reader never
+sees a half-written sidecar.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tasa_data.datasets.tasks import OUTCOMES, SPLITS
+
+SIDECAR_DIR = Path("meta") / "tasa"
+EPISODES_FILE = SIDECAR_DIR / "episodes.jsonl"
+DATASET_FILE = SIDECAR_DIR / "dataset.json"
+FORMAT_VERSION = 1
+RIGS = ("real", "sim", "fake", "import")
+MAX_LINE_BYTES = 4 * 1024 * 1024
+
+
+class SidecarError(ValueError):
+    """The sidecar is malformed or disagrees with the dataset; the message names the file and line."""
+
+
+@dataclass
+class EpisodeRecord:
+    """What the toolkit knows about one episode beyond LeRobot's own metadata."""
+
+    episode_index: int
+    task: str
+    condition: dict[str, Any] = field(default_factory=dict)
+    split: str = "train"
+    outcome: str = "unlabelled"
+    rig: str = "sim"
+    length: int = 0
+    recorded_at: str = ""  # ISO 8601, UTC
+    calibration_id: str | None = None
+    sync: dict[str, Any] = field(default_factory=dict)  # tick/late/stale counts, sample ages
+    baseline: list[float] | None = None  # raw tactile baseline (tips x taxels x axes, flattened)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> EpisodeRecord:
+        if not isinstance(self.episode_index, int) or isinstance(self.episode_index, bool) or self.episode_index < 0:
+            raise SidecarError(f"episode_index must be a non-negative integer, got {self.episode_index!r}")
+        if not isinstance(self.task, str) or not self.task:
+            raise SidecarError(f"episode {self.episode_index}: task must be a non-empty string")
+        if self.split not in SPLITS:
+            raise SidecarError(f"episode {self.episode_index}: split {self.split!r} not in {SPLITS}")
+        if self.outcome not in OUTCOMES:
+            raise SidecarError(f"episode {self.episode_index}: outcome {self.outcome!r} not in {OUTCOMES}")
+        if self.rig not in RIGS:
+            raise SidecarError(f"episode {self.episode_index}: rig {self.rig!r} not in {RIGS}")
+        if not isinstance(self.length, int) or isinstance(self.length, bool) or self.length < 0:
+            raise SidecarError(f"episode {self.episode_index}: length must be a non-negative integer")
+        for name in ("condition", "sync", "extra"):
+            if not isinstance(getattr(self, name), dict):
+                raise SidecarError(f"episode {self.episode_index}: {name} must be an object")
+        if self.baseline is not None:
+            if not isinstance(self.baseline, list) or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in self.baseline
+            ):
+                raise SidecarError(f"episode {self.episode_index}: baseline must be a list of finite numbers")
+        if self.calibration_id is not None and not isinstance(self.calibration_id, str):
+            raise SidecarError(f"episode {self.episode_index}: calibration_id must be a string")
+        return self
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), separators=(",", ":"), allow_nan=False)
+
+    @classmethod
+    def from_obj(cls, obj: Any) -> EpisodeRecord:
+        if not isinstance(obj, dict):
+            raise SidecarError(f"an episode record must be a JSON object, got {type(obj).__name__}")
+        known = set(cls.__dataclass_fields__)
+        unknown = set(obj) - known
+        if unknown:
+            raise SidecarError(f"unknown episode record keys {sorted(unknown)}")
+        if "episode_index" not in obj or "task" not in obj:
+            raise SidecarError("an episode record needs episode_index and task")
+        try:
+            rec = cls(**obj)
+        except TypeError as e:
+            raise SidecarError(f"bad episode record: {e}") from None
+        return rec.validate()
+
+
+def episodes_path(root: str | Path) -> Path:
+    return Path(root) / EPISODES_FILE
+
+
+def parse_episodes(text: str, source: str = "sidecar") -> list[EpisodeRecord]:
+    """Parse sidecar text; raises SidecarError naming the line. A torn last line (crash) is an error too."""
+    records: list[EpisodeRecord] = []
+    seen: set[int] = set()
+    for n, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        if len(line) > MAX_LINE_BYTES:
+            raise SidecarError(f"{source} line {n}: record larger than {MAX_LINE_BYTES} bytes")
+        try:
+            obj = json.loads(line)
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise SidecarError(f"{source} line {n}: not valid JSON ({e})") from None
+        try:
+            rec = EpisodeRecord.from_obj(obj)
+        except SidecarError as e:
+            raise SidecarError(f"{source} line {n}: {e}") from None
+        if rec.episode_index in seen:
+            raise SidecarError(f"{source} line {n}: episode {rec.episode_index} appears twice")
+        seen.add(rec.episode_index)
+        records.append(rec)
+    return sorted(records, key=lambda r: r.episode_index)
+
+
+def read_episodes(root: str | Path) -> list[EpisodeRecord]:
+    """All episode records of a dataset, sorted by episode index ([] when the dataset has no sidecar)."""
+    path = episodes_path(root)
+    if not path.exists():
+        return []
+    return parse_episodes(path.read_text(encoding="utf-8"), source=str(path))
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def append_episode(root: str | Path, record: EpisodeRecord) -> None:
+    """Append one record durably (fsync); refuses an episode index already present."""
+    record.validate()
+    existing = {r.episode_index for r in read_episodes(root)}
+    if record.episode_index in existing:
+        raise SidecarError(f"episode {record.episode_index} is already in the sidecar of {root}")
+    path = episodes_path(root)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(record.to_json() + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a file so that readers see the old or the new content, never a mix."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def write_episodes(root: str | Path, records: list[EpisodeRecord]) -> None:
+    """Replace the whole episode sidecar atomically."""
+    for r in records:
+        r.validate()
+    ordered = sorted(records, key=lambda r: r.episode_index)
+    indices = [r.episode_index for r in ordered]
+    if len(set(indices)) != len(indices):
+        raise SidecarError("write_episodes got the same episode index twice")
+    atomic_write_text(episodes_path(root), "".join(r.to_json() + "\n" for r in ordered))
+
+
+def read_dataset_info(root: str | Path) -> dict[str, Any]:
+    """The dataset-level sidecar (hand profile, format version, rig); {} when absent."""
+    path = Path(root) / DATASET_FILE
+    if not path.exists():
+        return {}
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise SidecarError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(obj, dict):
+        raise SidecarError(f"{path}: must hold a JSON object")
+    return obj
+
+
+def write_dataset_info(root: str | Path, info: dict[str, Any]) -> None:
+    info = {"format_version": FORMAT_VERSION, **info}
+    atomic_write_text(Path(root) / DATASET_FILE, json.dumps(info, indent=2, allow_nan=False) + "\n")
