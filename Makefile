@@ -44,3 +44,6 @@ clean:
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py $(BENCH)
+
+demo: $(STAMP)
+	$(PY) -m tasa_data.demo $(DEMO_ARGS)

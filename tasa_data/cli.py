@@ -1,0 +1,124 @@
+"""Shared command-line plumbing: draccus parsing as lerobot does it, subcommands, and one-line errors.
+
+Every tasa-* command parses a config dataclass with draccus (`--a.b=value`, `--config_path=file.yaml`),
+accepts `--log-level` (or `--log_level`), and exits non-zero with a one-line reason on bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+from tasa_data.log import setup_logging
+
+T = TypeVar("T")
+log = logging.getLogger(__name__)
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def _coerce(raw: str) -> Any:
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+def fold_dict_args(argv: Sequence[str], prefixes: Sequence[str]) -> list[str]:
+    """Turn `--condition.diameter=0.7 --condition.angle=-20` into `--condition={"diameter": 0.7, ...}`.
+
+    draccus does not accept dotted keys into a dict field; lerobot users expect them.
+    """
+    out: list[str] = []
+    folded: dict[str, dict[str, Any]] = {}
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        matched = False
+        for prefix in prefixes:
+            head = f"--{prefix}."
+            if arg.startswith(head):
+                key_val = arg[len(head) :]
+                if "=" in key_val:
+                    key, val = key_val.split("=", 1)
+                elif i + 1 < len(args):
+                    key, val = key_val, args[i + 1]
+                    i += 1
+                else:
+                    raise CliError(f"{arg} needs a value, e.g. {arg}=VALUE")
+                folded.setdefault(prefix, {})[key] = _coerce(val)
+                matched = True
+                break
+        if not matched:
+            out.append(arg)
+        i += 1
+    for prefix, d in folded.items():
+        out.append(f"--{prefix}={json.dumps(d)}")
+    return out
+
+
+def normalise_argv(argv: Sequence[str]) -> list[str]:
+    """Accept `--log-level` for `--log_level` and `--flag value` pairs as draccus does."""
+    out = []
+    for arg in argv:
+        if arg.startswith("--log-level"):
+            arg = "--log_level" + arg[len("--log-level") :]
+        out.append(arg)
+    return out
+
+
+def parse_config(config_class: type[T], argv: Sequence[str], prog: str, dict_fields: Sequence[str] = ()) -> T:
+    """Parse argv into `config_class` with draccus; `--help` prints the fields and exits 0."""
+    import draccus
+
+    args = fold_dict_args(normalise_argv(argv), dict_fields)
+    return draccus.parse(config_class=config_class, args=args, prog=prog)
+
+
+def run_main(
+    main: Callable[[T], int | None],
+    config_class: type[T],
+    prog: str,
+    argv: Sequence[str] | None = None,
+    dict_fields: Sequence[str] = (),
+) -> int:
+    """Parse, set up logging from the config's `log_level`, run, and turn errors into one-line exits."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        cfg = parse_config(config_class, argv, prog, dict_fields)
+        setup_logging(getattr(cfg, "log_level", "INFO"))
+        rc = main(cfg)
+        return int(rc or 0)
+    except CliError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def run_subcommands(
+    commands: dict[str, tuple[type, Callable[[Any], int | None], str]],
+    prog: str,
+    argv: Sequence[str] | None = None,
+    dict_fields: Sequence[str] = (),
+) -> int:
+    """`prog SUBCOMMAND [--flags]`: each subcommand is (config class, function, one-line help)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(f"usage: {prog} SUBCOMMAND [--options]   ({prog} SUBCOMMAND --help for its options)\n")
+        for name, (_, _, help_text) in commands.items():
+            print(f"  {name:<18} {help_text}")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in commands:
+        print(f"{prog}: error: unknown subcommand {name!r}; choose from {', '.join(commands)}", file=sys.stderr)
+        return 2
+    config_class, fn, _ = commands[name]
+    return run_main(fn, config_class, f"{prog} {name}", rest, dict_fields)
