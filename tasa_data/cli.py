@@ -10,11 +10,10 @@ import json
 import logging
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from typing import Any
 
 from tasa_data.log import setup_logging
 
-T = TypeVar("T")
 log = logging.getLogger(__name__)
 
 
@@ -73,7 +72,7 @@ def normalise_argv(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def parse_config(config_class: type[T], argv: Sequence[str], prog: str, dict_fields: Sequence[str] = ()) -> T:
+def parse_config[T](config_class: type[T], argv: Sequence[str], prog: str, dict_fields: Sequence[str] = ()) -> T:
     """Parse argv into `config_class` with draccus; `--help` prints the fields and exits 0."""
     import draccus
 
@@ -81,7 +80,7 @@ def parse_config(config_class: type[T], argv: Sequence[str], prog: str, dict_fie
     return draccus.parse(config_class=config_class, args=args, prog=prog)
 
 
-def run_main(
+def run_main[T](
     main: Callable[[T], int | None],
     config_class: type[T],
     prog: str,
