@@ -1,0 +1,371 @@
+"""A simulated Allegro Hand V4 on a python-can bus: it speaks the V4 protocol and integrates joint dynamics.
+
+The `allegro-sim` thread answers RTR HAND_INFO, SERIAL and FINGER_POSE, streams the 4 FINGER_POSE frames every
+`period_ms` while the position period is non-zero and the servos are on (SET_PERIOD, SYSTEM_ON), and moves
+its 16 joints from the PWM it receives:
+
+    torque_i = pwm_i / 1200 * max_torque_nm + external_i(q, qdot)        [N m]
+    inertia * qddot_i = torque_i - damping * qdot_i                       (no gravity, no friction)
+
+with the joint limits of its handedness as hard stops (the joint stops dead at a limit). SYSTEM_OFF zeroes
+the motor torque. Defaults (0.7 N m at PWM 1200, 2e-4 kg m^2, 0.01 N m s/rad) make the vendor's gains
+(kp 600, kd 15) settle in about 0.2 s. It streams at 3 ms in real time on a lightly loaded host; its own
+`stream_stats()` says how many periods it was late.
+
+Everything it receives is logged (thread-safe) for byte-level assertions, and faults can be injected:
+`stop_streaming()` / `resume_streaming()`, `drop_rate`, `send_error_frame()`, `send_malformed_frame()`,
+an unsupported `hw_version`, a `handedness` that disagrees with the driver's, `answer_rtr=False`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import random
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from tasa_data.drivers import allegro_protocol as proto
+from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER, PWM_GLOBAL_MAX, HandProfile
+
+ExternalTorque = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+# Integration sub-step (s): small against the default dynamics' time constants and the 3 ms period.
+_SUBSTEP_S = 0.0005
+
+
+@dataclass(frozen=True)
+class ReceivedFrame:
+    """A frame the simulated hand received, with its monotonic receive time."""
+
+    timestamp_ns: int
+    arbitration_id: int
+    msg_id: int
+    device_id: int
+    data: bytes
+    dlc: int
+    is_remote: bool
+    is_error: bool
+
+
+class SimulatedAllegro:
+    """An Allegro V4 on `channel` (python-can `interface`, "virtual" by default) driven by its own thread."""
+
+    def __init__(
+        self,
+        channel: str,
+        interface: str = "virtual",
+        handedness: str = "left",
+        hw_version: int = 4,
+        serial: str = "SAH040S0",
+        profile: HandProfile = DEFAULT_PROFILE,
+        *,
+        device_id: int = 0,
+        fw_version: int = 0x0400,
+        hw_minor: int = 0,
+        temperature_c: int = 35,
+        initial_q: np.ndarray | None = None,
+        max_torque_nm: float = 0.7,
+        inertia: float = 2e-4,
+        damping: float = 0.01,
+        answer_rtr: bool = True,
+        drop_rate: float = 0.0,
+        seed: int = 0,
+        log_maxlen: int = 200_000,
+        bus: can.BusABC | None = None,
+    ):
+        self.channel = channel
+        self.interface = interface
+        self.handedness = handedness
+        self.hw_version = hw_version
+        self.hw_minor = hw_minor
+        self.serial = serial
+        self.device_id = device_id
+        self.fw_version = fw_version
+        self.temperature_c = temperature_c
+        self.max_torque_nm = float(max_torque_nm)
+        self.inertia = float(inertia)
+        self.damping = float(damping)
+        self.answer_rtr = answer_rtr
+        self.drop_rate = float(drop_rate)
+        self.profile = dataclasses.replace(profile, handedness=handedness)
+        self._n = len(self.profile.all_joint_names)
+        self._nf = self._n // JOINTS_PER_FINGER
+        limits = self.profile.joint_limits_all
+        self._lo, self._hi = limits[:, 0].copy(), limits[:, 1].copy()
+        q0 = self.profile.home_pose_all if initial_q is None else np.asarray(initial_q, dtype=np.float64)
+        if q0.shape != (self._n,):
+            raise ValueError(f"initial_q has shape {q0.shape}, expected ({self._n},)")
+        self._q = np.clip(q0, self._lo, self._hi).astype(np.float64)
+        self._qd = np.zeros(self._n)
+        self._pwm = np.zeros(self._n)
+        self._ext: ExternalTorque | None = None
+        self._rng = random.Random(seed)
+        self._bus = bus
+        self._own_bus = bus is None
+        self._lock = threading.Lock()  # guards q/qd/pwm and the log against readers
+        self._log: collections.deque[ReceivedFrame] = collections.deque(maxlen=log_maxlen)
+        self._servo_on = False
+        self._period_ms = 0
+        self._paused = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t_integrated = time.monotonic()
+        self.pose_sets_sent = 0
+        self.late_periods = 0
+        self.frames_dropped = 0
+        self._stream_t0: float | None = None
+        self.link_error: str | None = None  # why the thread stopped early, if the bus failed
+
+    # ----- lifecycle -----
+    def start(self) -> SimulatedAllegro:
+        if self._thread is not None:
+            return self
+        if self._bus is None:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel)
+        self._stop.clear()
+        self._t_integrated = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name="allegro-sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> SimulatedAllegro:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ----- true state and the world's hook -----
+    @property
+    def q(self) -> np.ndarray:
+        """True joint positions (rad, 16, bus order)."""
+        with self._lock:
+            return self._q.copy()
+
+    @property
+    def qdot(self) -> np.ndarray:
+        with self._lock:
+            return self._qd.copy()
+
+    @property
+    def pwm(self) -> np.ndarray:
+        """PWM the motors apply now (zero while the servos are off)."""
+        with self._lock:
+            return self._pwm.copy()
+
+    def set_q(self, q: np.ndarray) -> None:
+        """Place the joints (clipped to the hard stops) at rest, e.g. to start a test from a known pose."""
+        with self._lock:
+            self._q = np.clip(np.asarray(q, dtype=np.float64), self._lo, self._hi)
+            self._qd[:] = 0.0
+
+    def set_external_torque(self, fn: ExternalTorque | None) -> None:
+        """fn(q16, qdot16) -> tau16 (N m) added to the motor torque: the simulated world's contact."""
+        self._ext = fn
+
+    @property
+    def servo_on(self) -> bool:
+        return self._servo_on
+
+    @property
+    def period_ms(self) -> int:
+        return self._period_ms
+
+    @property
+    def streaming(self) -> bool:
+        return self._period_ms > 0 and self._servo_on and not self._paused
+
+    def stream_stats(self) -> dict:
+        """Sets of 4 position frames sent, periods missed because the thread was late, achieved rate."""
+        elapsed = None if self._stream_t0 is None else time.monotonic() - self._stream_t0
+        return {
+            "pose_sets_sent": self.pose_sets_sent,
+            "late_periods": self.late_periods,
+            "frames_dropped": self.frames_dropped,
+            "rate_hz": (self.pose_sets_sent / elapsed) if elapsed else 0.0,
+        }
+
+    # ----- the received log -----
+    def received(self) -> list[ReceivedFrame]:
+        with self._lock:
+            return list(self._log)
+
+    def clear_received(self) -> None:
+        with self._lock:
+            self._log.clear()
+
+    def received_pwm(self) -> list[tuple[int, int, tuple[int, ...]]]:
+        """(receive ns, finger, 4 PWM values) of every well-formed SET_TORQUE frame received."""
+        out = []
+        for fr in self.received():
+            if proto.SET_TORQUE <= fr.msg_id < proto.SET_TORQUE + self._nf and len(fr.data) == proto.FINGER_DLC:
+                out.append((fr.timestamp_ns, fr.msg_id - proto.SET_TORQUE, proto.decode_torques(fr.data)))
+        return out
+
+    # ----- faults -----
+    def stop_streaming(self) -> None:
+        """Stop sending position frames (as a hand whose CAN link broke), keeping everything else."""
+        self._paused = True
+
+    def resume_streaming(self) -> None:
+        self._paused = False
+
+    def send_error_frame(self) -> None:
+        self._send(can.Message(is_error_frame=True, is_extended_id=False, arbitration_id=0, dlc=0))
+
+    def send_malformed_frame(self, kind: str = "wrong_dlc", finger: int = 0) -> None:
+        """Inject one bad frame: "wrong_dlc" (a FINGER_POSE with 6 bytes) or "unknown_id" (an id V4 never sends)."""
+        if kind == "wrong_dlc":
+            counts = proto.encode_finger_pose(self.q[finger * JOINTS_PER_FINGER : (finger + 1) * JOINTS_PER_FINGER])
+            self._send(proto.frame(proto.FINGER_POSE + finger, counts[:-2], self.device_id))
+        elif kind == "unknown_id":
+            self._send(proto.frame(0x1F0, b"\x01\x02", self.device_id))
+        else:
+            raise ValueError(f"unknown malformed frame kind {kind!r}; expected 'wrong_dlc' or 'unknown_id'")
+
+    # ----- internals -----
+    def _send(self, msg: can.Message) -> None:
+        bus = self._bus
+        if bus is None:
+            raise RuntimeError("SimulatedAllegro is not started")
+        bus.send(msg)
+
+    def _hand_info(self) -> proto.HandInfo:
+        status = proto.STATUS_SERVO_ON if self._servo_on else 0
+        return proto.HandInfo(
+            hw_raw=((self.hw_version & 0xFF) << 8) | (self.hw_minor & 0xFF),
+            fw_version=self.fw_version,
+            hand_type=1 if self.handedness == "left" else 0,
+            temperature_c=self.temperature_c,
+            status=status,
+        )
+
+    def _integrate(self, now: float) -> None:
+        dt = now - self._t_integrated
+        if dt <= 0:
+            return
+        self._t_integrated = now
+        dt = min(dt, 0.05)  # after a long stall, do not fling the joints
+        steps = max(1, int(np.ceil(dt / _SUBSTEP_S)))
+        h = dt / steps
+        with self._lock:
+            q, qd = self._q, self._qd
+            motor = self._pwm * (self.max_torque_nm / PWM_GLOBAL_MAX)
+            ext = self._ext
+            if ext is not None:
+                motor = motor + np.asarray(ext(q.copy(), qd.copy()), dtype=np.float64)
+            inv_i = 1.0 / self.inertia
+            for _ in range(steps):
+                qd += (motor - self.damping * qd) * (inv_i * h)
+                q += qd * h
+                below, above = q < self._lo, q > self._hi
+                if below.any() or above.any():
+                    np.clip(q, self._lo, self._hi, out=q)
+                    qd[(below & (qd < 0)) | (above & (qd > 0))] = 0.0
+
+    def _send_poses(self, fingers: range | tuple[int, ...]) -> None:
+        q = self.q
+        for f in fingers:
+            if self.drop_rate > 0 and self._rng.random() < self.drop_rate:
+                self.frames_dropped += 1
+                continue
+            data = proto.encode_finger_pose(q[f * JOINTS_PER_FINGER : (f + 1) * JOINTS_PER_FINGER])
+            self._send(proto.frame(proto.FINGER_POSE + f, data, self.device_id))
+
+    def _handle(self, msg: can.Message, now: float) -> None:
+        msg_id, dev = proto.split_wire_id(msg.arbitration_id)
+        data = bytes(msg.data)
+        with self._lock:
+            self._log.append(
+                ReceivedFrame(
+                    timestamp_ns=time.monotonic_ns(),
+                    arbitration_id=msg.arbitration_id,
+                    msg_id=msg_id,
+                    device_id=dev,
+                    data=data,
+                    dlc=msg.dlc,
+                    is_remote=msg.is_remote_frame,
+                    is_error=msg.is_error_frame,
+                )
+            )
+        if msg.is_error_frame or dev != self.device_id:
+            return
+        if msg.is_remote_frame:
+            if not self.answer_rtr:
+                return
+            if msg_id == proto.HAND_INFO:
+                self._send(proto.frame(proto.HAND_INFO, proto.encode_hand_info(self._hand_info()), self.device_id))
+            elif msg_id == proto.SERIAL:
+                self._send(proto.frame(proto.SERIAL, proto.encode_serial(self.serial), self.device_id))
+            elif proto.FINGER_POSE <= msg_id < proto.FINGER_POSE + self._nf:
+                self._send_poses((msg_id - proto.FINGER_POSE,))
+            return
+        if proto.SET_TORQUE <= msg_id < proto.SET_TORQUE + self._nf:
+            if len(data) != proto.FINGER_DLC or not self._servo_on:
+                return
+            self._integrate(now)  # the old PWM acted until now
+            f = msg_id - proto.SET_TORQUE
+            values = np.clip(proto.decode_torques(data), -PWM_GLOBAL_MAX, PWM_GLOBAL_MAX)
+            with self._lock:
+                self._pwm[f * JOINTS_PER_FINGER : (f + 1) * JOINTS_PER_FINGER] = values
+        elif msg_id == proto.SET_PERIOD and len(data) == proto.PERIOD_DLC:
+            self._period_ms = proto.decode_period(data)[0]
+        elif msg_id == proto.SYSTEM_ON:
+            self._servo_on = True
+        elif msg_id == proto.SYSTEM_OFF:
+            self._integrate(now)
+            self._servo_on = False
+            with self._lock:
+                self._pwm[:] = 0.0
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except (can.CanError, OSError) as e:
+            # The link went away under the hand (the driver's side closed first): stop quietly, say why.
+            self.link_error = f"{type(e).__name__}: {e}"
+
+    def _loop(self) -> None:
+        bus = self._bus
+        assert bus is not None
+        next_t: float | None = None
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.streaming:
+                period = self._period_ms / 1000.0
+                if next_t is None:
+                    next_t = now + period
+                    if self._stream_t0 is None:
+                        self._stream_t0 = now
+                if now >= next_t:
+                    self._integrate(now)
+                    self._send_poses(range(self._nf))
+                    self.pose_sets_sent += 1
+                    next_t += period
+                    if next_t < now:  # more than a period late: skip ahead, keep the phase
+                        missed = int((now - next_t) / period) + 1
+                        self.late_periods += missed
+                        next_t += missed * period
+                    continue
+                timeout = next_t - now
+            else:
+                next_t = None
+                timeout = 0.01
+                self._integrate(now)
+            msg = bus.recv(timeout=timeout)
+            if msg is not None:
+                self._handle(msg, time.monotonic())

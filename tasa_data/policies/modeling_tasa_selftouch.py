@@ -1,0 +1,134 @@
+"""The TaSA self-touch FCN (phase 1): predicts the self-touch tactile s_hat_t from q_t and the paired command.
+
+Works on lerobot-normalised batches (MIN_MAX, [-1, 1]); targets are shifted to [0, 1] because the final
+GELU of Table I cannot go below about -0.17. The statistics it was trained with live in its own buffers,
+so `predict_physical` maps radians to tactile counts without a processor.
+"""
+
+from __future__ import annotations
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor, nn
+
+from tasa_data.policies.configuration_tasa_selftouch import (
+    ACTION_KEY,
+    STATE_KEY,
+    TACTILE_KEY,
+    TasaSelftouchConfig,
+)
+from tasa_data.policies.scaling import MinMaxScaler, from_unit, to_unit
+
+
+class SelftouchFCN(nn.Module):
+    """Linear + GELU layers, dropout after each encoder layer, a GELU on the output too (Table I)."""
+
+    def __init__(
+        self, input_dim: int, output_dim: int, encoder_dims: list[int], decoder_dims: list[int], dropout: float
+    ):
+        super().__init__()
+        widths = [input_dim, *encoder_dims, *decoder_dims, output_dim]
+        layers: list[nn.Module] = []
+        for k in range(len(widths) - 1):
+            layers += [nn.Linear(widths[k], widths[k + 1]), nn.GELU()]
+            if k < len(encoder_dims):
+                layers.append(nn.Dropout(dropout))
+        self.net = nn.Sequential(*layers)
+
+    def linears(self) -> list[nn.Linear]:
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
+    def dropout_after(self) -> list[bool]:
+        """For each Linear, whether a dropout follows its GELU (used by the fused trainer)."""
+        mods = list(self.net)
+        flags = []
+        for i, m in enumerate(mods):
+            if isinstance(m, nn.Linear):
+                flags.append(i + 2 < len(mods) and isinstance(mods[i + 2], nn.Dropout))
+        return flags
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def paired_command(action: Tensor, pairing: str) -> Tensor:
+    """The command paired with q_t from a batch's action: (B, 2, n) = [a[t-1], a[t]] or (B, n) = a[t]."""
+    if action.dim() == 3:
+        return action[:, 0] if pairing == "prev" else action[:, -1]
+    return action
+
+
+class TasaSelftouchPolicy(PreTrainedPolicy):
+    """Self-touch FCN as a lerobot policy: forward -> (loss, metrics); select_action -> s_hat (counts)."""
+
+    config_class = TasaSelftouchConfig
+    name = "tasa_selftouch"
+
+    def __init__(self, config: TasaSelftouchConfig, dataset_stats: dict | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        p = config.profile
+        self.n_joints, self.n_tactile = p.n_joints, p.n_tactile
+        self.fcn = SelftouchFCN(
+            config.input_dim, config.output_dim, config.encoder_dims, config.decoder_dims, config.dropout
+        )
+        stats = dataset_stats or {}
+        self.state_scaler = MinMaxScaler(self.n_joints, stats.get(STATE_KEY), STATE_KEY)
+        self.tactile_scaler = MinMaxScaler(self.n_tactile, stats.get(TACTILE_KEY), TACTILE_KEY)
+        self.action_scaler = MinMaxScaler(self.n_joints, stats.get(ACTION_KEY), ACTION_KEY)
+
+    # ----- model -----
+    def predict_normalized(self, state: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:
+        """(s_hat, aux) in the normalised [-1, 1] scale of the training data, from normalised q_t and command."""
+        y = from_unit(self.fcn(torch.cat([state, command], dim=-1)))
+        return y[..., : self.n_tactile], y[..., self.n_tactile :]
+
+    def loss_terms(self, state: Tensor, tactile: Tensor, command: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(total, tactile MSE, aux MSE), targets in [0, 1]."""
+        y = self.fcn(torch.cat([state, command], dim=-1))
+        tactile_mse = nn.functional.mse_loss(y[:, : self.n_tactile], to_unit(tactile))
+        aux = self.config.aux_target
+        if aux == "none":
+            aux_mse = torch.zeros((), device=y.device)
+        else:
+            aux_ref = state if aux == "state" else command
+            aux_mse = nn.functional.mse_loss(y[:, self.n_tactile :], to_unit(aux_ref))
+        total = self.config.tactile_loss_weight * tactile_mse + self.config.aux_loss_weight * aux_mse
+        return total, tactile_mse, aux_mse
+
+    # ----- lerobot policy API -----
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        command = paired_command(batch[ACTION_KEY], self.config.pairing)
+        total, tactile_mse, aux_mse = self.loss_terms(batch[STATE_KEY], batch[TACTILE_KEY], command)
+        return total, {"tactile_mse": float(tactile_mse.detach()), "aux_mse": float(aux_mse.detach())}
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """s_hat_t in tactile counts for a normalised frame (state, and the paired command in `action`).
+
+        Without an `action` entry the measured joints stand in for the command (a hand at rest tracks its target).
+        """
+        state = batch[STATE_KEY]
+        state = state.unsqueeze(0) if state.dim() == 1 else state
+        command = batch.get(ACTION_KEY)
+        command = state if command is None else paired_command(command, self.config.pairing)
+        command = command.unsqueeze(0) if command.dim() == 1 else command
+        s_hat, _ = self.predict_normalized(state, command)
+        return self.tactile_scaler.unnormalize(s_hat)
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        return self.select_action(batch).unsqueeze(1)
+
+    @torch.no_grad()
+    def predict_physical(self, q: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:
+        """(s_hat counts, auxiliary output in its own units) from joints and command in rad, no processor needed."""
+        s_hat, aux = self.predict_normalized(self.state_scaler.normalize(q), self.action_scaler.normalize(command))
+        aux_scaler = self.action_scaler if self.config.aux_target == "command" else self.state_scaler
+        return self.tactile_scaler.unnormalize(s_hat), aux_scaler.unnormalize(aux)
+
+    def reset(self) -> None:
+        """Stateless: nothing to clear between episodes."""
+
+    def get_optim_params(self) -> dict:
+        return self.fcn.parameters()

@@ -1,0 +1,256 @@
+"""A recording session: episodes of one task and condition, teleoperated, synchronized, saved durably.
+
+For each episode: the tactile baseline is captured with the fingers free (operator off on the simulated
+rig), the 10 Hz synchronizer fills an `EpisodeBuffer` for the episode's length, and the finished episode is
+handed to the `dataset-writer` thread. A fault (a stream stale past its limit, a driver error, a lost
+device) stops the episode at once, holds the hand (teleop stops forwarding), tells the person why, and the
+episode is not saved (kept with `extra.fault` only when asked). Discarded episodes are re-recorded.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tasa_data.datasets.sidecar import EpisodeRecord
+from tasa_data.datasets.tasks import Task
+from tasa_data.datasets.writer import AsyncEpisodeWriter
+from tasa_data.recorders.control import DISCARD, QUIT, STOP, EpisodeControl
+from tasa_data.recorders.episode import EpisodeBuffer
+from tasa_data.recorders.rig import Rig, StreamBounds
+from tasa_data.recorders.sync import Synchronizer, Tick
+from tasa_data.recorders.teleop import TeleopLoop
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SessionSettings:
+    """How episodes are recorded (the CLI fills this from its flags)."""
+
+    episodes: int = 1
+    episode_frames: int = 400
+    fps: float = 10.0
+    baseline_s: float = 1.0
+    bounds: StreamBounds = field(default_factory=StreamBounds)
+    fault_after_s: float = 0.5
+    late_after_s: float = 0.005
+    label_outcomes: bool = False
+    keep_faulted: bool = False
+    max_faults: int = 3  # faulted attempts in a row before the session gives up
+    ready_timeout_s: float = 5.0
+    progress_every_s: float = 1.0
+    seed: int = 0
+
+
+@dataclass
+class EpisodeResult:
+    """What happened to one attempt: saved (with its index future), discarded or faulted, and why."""
+
+    attempt: int
+    status: str  # "saved", "discarded", "faulted", "quit"
+    frames: int
+    reason: str = ""
+    sync: dict[str, Any] = field(default_factory=dict)
+    future: Any = None
+
+    @property
+    def episode_index(self) -> int | None:
+        return None if self.future is None else self.future.result()
+
+
+class RecordingSession:
+    """Runs episodes on a connected rig into an open `AsyncEpisodeWriter` (both owned by the caller)."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        writer: AsyncEpisodeWriter,
+        task: Task,
+        condition: dict[str, Any],
+        settings: SessionSettings,
+        control: EpisodeControl,
+        display: Any = None,
+        printer: Callable[[str], None] | None = None,
+    ) -> None:
+        self.rig = rig
+        self.writer = writer
+        self.task = task
+        self.condition = task.validate(condition)
+        self.task_string = task.task_string(self.condition)
+        self.settings = settings
+        self.control = control
+        self.display = display
+        self.printer = printer or control.notify
+        self.results: list[EpisodeResult] = []
+        self.teleop = TeleopLoop(rig.leader, rig.hand, stale_after_s=settings.bounds.leader)
+        self._sync: Synchronizer | None = None
+
+    # ----- session -----
+    def run(self) -> list[EpisodeResult]:
+        """Record until `episodes` were saved, the person quits, or faults repeat; returns every attempt."""
+        s = self.settings
+        saved = 0
+        faults_in_row = 0
+        attempt = 0
+        self.teleop.start()
+        try:
+            while saved < s.episodes:
+                cmd = self.control.wait_start(saved, s.episodes)
+                if cmd == QUIT:
+                    break
+                result = self.record_episode(attempt, saved)
+                attempt += 1
+                self.results.append(result)
+                if result.status == "saved":
+                    saved += 1
+                    faults_in_row = 0
+                elif result.status == "faulted":
+                    faults_in_row += 1
+                    if faults_in_row >= s.max_faults:
+                        self.control.notify(f"{faults_in_row} faulted attempts in a row: stopping the session")
+                        break
+                if result.status == "quit":
+                    break
+        finally:
+            self.teleop.stop()
+        return self.results
+
+    @property
+    def faulted(self) -> list[EpisodeResult]:
+        return [r for r in self.results if r.status == "faulted"]
+
+    # ----- one episode -----
+    def _prepare(self, attempt: int) -> np.ndarray:
+        """Reset the simulated world and capture the tactile baseline with the fingers free."""
+        sim = self.rig.sim
+        if sim is not None:
+            sim.reset_episode(seed=self.settings.seed + attempt)
+            sim.set_operator_enabled(False)
+        try:
+            baseline = self.rig.xela.capture_baseline(self.settings.baseline_s)
+        finally:
+            if sim is not None:
+                sim.set_operator_enabled(True)
+        self.teleop.release()
+        self.rig.wait_ready(self.settings.ready_timeout_s, self.settings.bounds)
+        return np.asarray(baseline, dtype=np.float32)
+
+    def record_episode(self, attempt: int, saved_so_far: int) -> EpisodeResult:
+        s = self.settings
+        try:
+            baseline = self._prepare(attempt)
+        except Exception as e:
+            self.teleop.hold(str(e))
+            msg = f"episode {saved_so_far + 1} could not start: {e}"
+            self.control.notify(msg)
+            return EpisodeResult(attempt, "faulted", 0, reason=str(e))
+        buf = EpisodeBuffer(self.rig.profile, s.episode_frames)
+        sim = self.rig.sim
+        display = self.display
+        control = self.control
+        set_tick = getattr(control, "set_tick", None)
+
+        def on_tick(tick: Tick) -> None:
+            gt = sim.ground_truth() if sim is not None else None
+            buf.append(tick, gt)
+            if set_tick is not None:
+                set_tick(tick.index + 1)
+            if display is not None:
+                display.log_frame(buf.last_frame(), {"stale": list(tick.stale), "lateness_ms": tick.lateness_ns / 1e6})
+
+        sync = self._sync = Synchronizer(
+            self.rig.streams(s.bounds),
+            s.fps,
+            on_tick,
+            late_after_s=s.late_after_s,
+            fault_after_s=s.fault_after_s,
+        )
+        sync.start(s.episode_frames)
+        command = None
+        next_progress = time.monotonic() + s.progress_every_s
+        while not sync.wait(0.02):
+            cmd = control.poll()
+            if cmd in (STOP, DISCARD, QUIT):
+                command = cmd
+                sync.stop(cmd)
+                break
+            if time.monotonic() >= next_progress:
+                next_progress += s.progress_every_s
+                self.printer(self._progress(saved_so_far, buf.length, sync))
+        sync.wait()
+        sync.join()
+        stats = sync.stats.summary()
+        if sync.fault is not None:
+            self.teleop.hold(sync.fault)
+            keep = s.keep_faulted and buf.length > 0
+            self.control.notify(
+                f"episode {saved_so_far + 1} stopped after {buf.length} frames: {sync.fault}; "
+                + ("kept, marked as faulted" if keep else "not saved")
+                + ". The hand holds its pose; check the device, then start again"
+            )
+            if keep:
+                fut = self._submit(buf, baseline, stats, attempt, outcome="failure", fault=sync.fault)
+                return EpisodeResult(attempt, "faulted", buf.length, sync.fault, stats, fut)
+            return EpisodeResult(attempt, "faulted", buf.length, sync.fault, stats)
+        if command == DISCARD:
+            self.control.notify(f"episode {saved_so_far + 1} discarded ({buf.length} frames); recording it again")
+            return EpisodeResult(attempt, "discarded", buf.length, "discarded by the operator", stats)
+        if command == QUIT:
+            self.control.notify(f"quit: episode in progress ({buf.length} frames) not saved")
+            return EpisodeResult(attempt, "quit", buf.length, "quit during the episode", stats)
+        if buf.length == 0:
+            return EpisodeResult(attempt, "discarded", 0, "no frames", stats)
+        outcome = "unlabelled"
+        if s.label_outcomes:
+            suggestion = None
+            if sim is not None:
+                ok = sim.success()
+                suggestion = None if ok is None else ("success" if ok else "failure")
+            outcome = control.ask_outcome(saved_so_far, suggestion)
+        fut = self._submit(buf, baseline, stats, attempt, outcome=outcome)
+        reason = "stopped early" if command == STOP else ""
+        self.printer(
+            f"episode {saved_so_far + 1}/{s.episodes} recorded: {buf.length} frames, "
+            f"{stats['late_ticks']} late ticks, stale {stats['stale']}; saving"
+        )
+        return EpisodeResult(attempt, "saved", buf.length, reason, stats, fut)
+
+    def _submit(self, buf: EpisodeBuffer, baseline: np.ndarray, stats: dict, attempt: int, outcome: str, fault=None):
+        extra: dict[str, Any] = {"attempt": attempt, "seed": self.settings.seed + attempt}
+        if fault is not None:
+            extra["fault"] = fault
+        record = EpisodeRecord(
+            episode_index=0,
+            task=self.task.name,
+            condition=dict(self.condition),
+            outcome=outcome,
+            rig=self.rig.kind,
+            calibration_id=self.rig.calibration_id(),
+            sync=stats,
+            baseline=[float(v) for v in baseline.reshape(-1)],
+            extra=extra,
+        )
+        gt = buf.ground_truth() if self.rig.sim is not None else None
+        return self.writer.submit(buf.frames(self.task_string), record, gt or None)
+
+    def _progress(self, saved: int, frames: int, sync: Synchronizer) -> str:
+        s = self.settings
+        left = (s.episode_frames - frames) / s.fps
+        h = self.rig.health()
+        rates = []
+        for name, key in (("leader", "leader"), ("hand", "allegro"), ("xela", "xela")):
+            r = h.get(key, {}).get("rate_hz")
+            rates.append(f"{name} {r:.0f} Hz" if isinstance(r, int | float) else f"{name} -")
+        st = sync.stats
+        stale = ", ".join(f"{k} {v}" for k, v in st.stale.items() if v) or "none"
+        return (
+            f"episode {saved + 1}/{s.episodes}: {frames}/{s.episode_frames} frames, {left:.1f} s left | "
+            + " ".join(rates)
+            + f" | late ticks {st.late_ticks}, stale {stale} | writer queue {self.writer.pending}"
+        )
