@@ -2,7 +2,8 @@
 
 Parsing: `parse_frame` on a two-sensor frame (one sensor per fingertip) and on the single-sensor
 368-taxel Allegro frame, both written by the fake server as 1.8 frames (data, integer, temp), one
-thread. Goal: at least 20x the stream rate.
+thread, timed in thread CPU seconds (so a loaded machine does not count against it). Goal: at least
+20x the stream rate.
 
 Client CPU: the fake server runs in a child process (so its CPU is not counted); this process runs
 only `XelaStream`. The share is this process's CPU time over wall time while the fake streams at
@@ -48,8 +49,9 @@ def parse_rate(layout: str, seconds: float) -> tuple[float, float, int]:
     fmap = resolve_fingertip_map(layout, DEFAULT_PROFILE)
     rates = []
     for fn in (lambda: parse_frame(text, fmap, DEFAULT_PROFILE), lambda: json.loads(text)):
-        n, t0 = 0, time.perf_counter()
-        while (elapsed := time.perf_counter() - t0) < seconds:
+        # Thread CPU time, not wall time: "on one core" even when the machine is shared and loaded.
+        n, t0 = 0, time.thread_time()
+        while (elapsed := time.thread_time() - t0) < seconds:
             for _ in range(50):
                 fn()
             n += 50

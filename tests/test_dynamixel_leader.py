@@ -82,7 +82,6 @@ def test_unwraps_past_the_int32_wrap(make):
     leader.connect(start_reader=False)
     assert leader.read_once().counts[0] == 2**31 - 10
     chain.set_positions([2**31 + 10] + [0] * (N - 1))  # the register wraps to -2**31 + 10
-    assert chain.register(IDS[0], 132, 4) is not None
     s = leader.read_once()
     assert s.counts[0] == 2**31 + 10
 

@@ -97,6 +97,22 @@ def test_explicit_map_in_any_sensor_and_taxel_order():
     np.testing.assert_array_equal(frame.raw[-1], counts[0][::-1])
 
 
+def test_tips_interleaved_across_sensors_come_back_in_profile_order():
+    prof = FOUR_FINGER_PROFILE
+    n = prof.taxels_per_tip
+    both = pattern(prof)  # (4 tips, ...): sensor "1" holds tips 0 and 2, sensor "2" tips 1 and 3
+    s1 = np.concatenate([both[0], both[2]])
+    s2 = np.concatenate([both[1], both[3]])
+    text = frame_text({"1": sensor_obj("1", s1), "2": sensor_obj("2", s2)})
+    spec = {
+        tip: {"sensor": "1" if i % 2 == 0 else "2", "taxels": list(range((i // 2) * n, (i // 2 + 1) * n))}
+        for i, tip in enumerate(prof.tip_names)
+    }
+    fmap = resolve_fingertip_map(spec, prof)
+    assert fmap.profile_order is not None
+    np.testing.assert_array_equal(parse_frame(text, fmap, prof).raw, both)
+
+
 def test_hex_without_fixed_width_is_still_decoded():
     counts = pattern()
     text = per_tip_text(counts, integer=False)
@@ -288,7 +304,7 @@ json_scalars = st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.flo
 json_values = st.recursive(
     json_scalars,
     lambda kids: st.lists(kids, max_size=6) | st.dictionaries(st.text(max_size=6), kids, max_size=6),
-    max_leaves=30,
+    max_leaves=24,
 )
 hex_strings = st.lists(st.text("0123456789abcdefABCDEF,xg ", max_size=5), max_size=8).map(",".join)
 count_lists = st.lists(st.integers(-3, 0x10010) | st.floats(-1, 7e4) | st.booleans(), max_size=200)

@@ -1,0 +1,170 @@
+"""Dataset validation: a toolkit dataset loads with stock lerobot and agrees with its contract and sidecar.
+
+`check_dataset(root)` loads the dataset with stock `LeRobotDataset(repo_id, root=...)`, then checks the
+features against the hand profile's contract, the fps, one sidecar record per episode with the right
+length, a catalogue condition and the catalogue's split, monotonic tick times, and that no crash journal
+is waiting. Each problem is one line naming what to check.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tasa_data.datasets import sidecar
+from tasa_data.datasets.tasks import UnknownConditionError, get_task
+from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, HandProfile, timing_key
+
+
+@dataclass
+class CheckReport:
+    root: str
+    episodes: int = 0
+    frames: int = 0
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "root": self.root,
+            "ok": self.ok,
+            "episodes": self.episodes,
+            "frames": self.frames,
+            "problems": self.problems,
+            "warnings": self.warnings,
+        }
+
+
+def _episode_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    files = sorted(p for p in (root / "data").glob("*/*.parquet") if not p.name.startswith("."))
+    table = pa.concat_tables([pq.read_table(f, columns=columns) for f in files]) if files else None
+    if table is None:
+        return {c: np.zeros(0) for c in columns}
+    return {c: np.asarray(table.column(c).to_numpy(zero_copy_only=False)) for c in columns}
+
+
+def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
+    """Validate a dataset; the report's problems are empty when it is good."""
+    root = Path(root)
+    report = CheckReport(str(root))
+    if not (root / "meta" / "info.json").exists():
+        report.problems.append(f"{root}: no meta/info.json: not a LeRobot dataset (check the path)")
+        return report
+    from tasa_data.datasets.writer import JOURNAL_DIR
+
+    pending = sorted((root / JOURNAL_DIR).glob("episode_*.npz")) if (root / JOURNAL_DIR).is_dir() else []
+    if pending:
+        report.problems.append(
+            f"{len(pending)} journaled episode(s) not yet in the dataset (a recorder was killed): "
+            f"run `tasa-dataset repair --root {root}`"
+        )
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+        report.episodes, report.frames = ds.num_episodes, ds.num_frames
+        fps = ds.fps
+        features = ds.features
+        ep_lengths = {int(e["episode_index"]): int(e["length"]) for e in ds.meta.episodes}
+    except Exception as e:
+        report.problems.append(
+            f"stock LeRobotDataset does not load {root}: {type(e).__name__}: {str(e)[:300]}; "
+            f"try `tasa-dataset repair --root {root}`"
+        )
+        return report
+
+    try:
+        dinfo = sidecar.read_dataset_info(root)
+    except sidecar.SidecarError as e:
+        report.problems.append(str(e))
+        dinfo = {}
+    profile: HandProfile = DEFAULT_PROFILE
+    if "profile" in dinfo:
+        try:
+            profile = HandProfile.from_dict(dinfo["profile"])
+        except (TypeError, ValueError) as e:
+            report.problems.append(f"meta/tasa/dataset.json: bad hand profile ({e})")
+    else:
+        report.warnings.append("no meta/tasa/dataset.json: checked against the default hand profile")
+    if "fps" in dinfo and dinfo["fps"] != fps:
+        report.problems.append(f"fps {fps} in meta/info.json but {dinfo['fps']} in meta/tasa/dataset.json")
+    for key, ft in profile.feature_spec().items():
+        have = features.get(key)
+        if have is None:
+            report.problems.append(f"feature {key} of the contract is missing")
+            continue
+        if have["dtype"] != ft["dtype"] or tuple(have["shape"]) != tuple(ft["shape"]):
+            report.problems.append(
+                f"feature {key} is {have['dtype']} {tuple(have['shape'])}, contract {ft['dtype']} {tuple(ft['shape'])}"
+            )
+        elif ft["names"] is not None and list(have.get("names") or []) != list(ft["names"]):
+            report.problems.append(f"feature {key} names differ from the hand profile's")
+
+    try:
+        records = sidecar.read_episodes(root)
+    except sidecar.SidecarError as e:
+        report.problems.append(f"sidecar: {e}; try `tasa-dataset repair --root {root}`")
+        records = []
+    by_index = {r.episode_index: r for r in records}
+    missing = sorted(set(ep_lengths) - set(by_index))
+    extra = sorted(set(by_index) - set(ep_lengths))
+    if missing:
+        report.problems.append(f"episodes {missing[:10]} have no sidecar record")
+    if extra:
+        report.problems.append(f"sidecar records for episodes {extra[:10]} that the dataset does not have")
+    task_name = dinfo.get("task")
+    for idx, rec in sorted(by_index.items()):
+        if idx not in ep_lengths:
+            continue
+        where = f"episode {idx}"
+        if rec.length != ep_lengths[idx]:
+            report.problems.append(f"{where}: sidecar length {rec.length}, dataset {ep_lengths[idx]} frames")
+        if task_name is not None and rec.task != task_name:
+            report.problems.append(f"{where}: task {rec.task!r} in a dataset of {task_name!r}")
+        try:
+            task = get_task(rec.task)
+            expected = task.split(rec.condition, idx)
+            if rec.split != expected:
+                report.problems.append(f"{where}: split {rec.split!r}, the catalogue says {expected!r}")
+        except UnknownConditionError as e:
+            report.problems.append(f"{where}: {e}")
+        if rec.baseline is not None and len(rec.baseline) != profile.n_tactile:
+            report.problems.append(f"{where}: baseline has {len(rec.baseline)} values, expected {profile.n_tactile}")
+
+    tick_key = timing_key("tick")
+    if tick_key in features:
+        cols = _episode_columns(root, ["episode_index", tick_key])
+        ep, tick = cols["episode_index"], cols[tick_key].reshape(-1)
+        for idx in np.unique(ep):
+            t = tick[ep == idx]
+            if t.size > 1 and not np.all(np.diff(t) > 0):
+                report.problems.append(f"episode {int(idx)}: tick times are not increasing")
+        stamps = [timing_key(s) for s in TIMING_STREAMS[1:] if timing_key(s) in features]
+        if stamps:
+            cols = _episode_columns(root, stamps)
+            for k in stamps:
+                if np.any(cols[k] <= 0):
+                    report.warnings.append(f"{k}: some frames have no sample time")
+    return report
+
+
+def format_report(report: CheckReport) -> str:
+    lines = [f"{report.root}: {report.episodes} episodes, {report.frames} frames: " + ("OK" if report.ok else "FAIL")]
+    lines += [f"  problem: {p}" for p in report.problems]
+    lines += [f"  warning: {w}" for w in report.warnings]
+    return "\n".join(lines)
+
+
+def report_json(report: CheckReport) -> str:
+    return json.dumps(report.to_dict(), indent=2)

@@ -1,0 +1,98 @@
+"""Dataset summary: episodes per task, condition and split, durations, outcomes and synchronization figures.
+
+Read from meta/info.json and the sidecar only (no frames), so it is instant on any dataset size.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from tasa_data.datasets import sidecar
+
+
+def dataset_info(root: str | Path) -> dict[str, Any]:
+    """A JSON-safe summary of a toolkit dataset."""
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        raise FileNotFoundError(f"{root}: no meta/info.json: not a LeRobot dataset (check the path)")
+    info = json.loads(info_path.read_text(encoding="utf-8"))
+    fps = float(info.get("fps") or 0) or 1.0
+    records = sidecar.read_episodes(root)
+    dinfo = sidecar.read_dataset_info(root)
+    groups: dict[tuple, dict[str, Any]] = defaultdict(
+        lambda: {"episodes": 0, "frames": 0, "outcomes": defaultdict(int)}
+    )
+    sync = {"ticks": 0, "late_ticks": 0, "missed_ticks": 0, "stale": defaultdict(int), "lateness_ms_p99_max": 0.0}
+    rigs: dict[str, int] = defaultdict(int)
+    faulted = 0
+    for r in records:
+        label = " ".join(f"{k}={v}" for k, v in r.condition.items()) or "none"
+        g = groups[(r.task, label, r.split)]
+        g["episodes"] += 1
+        g["frames"] += r.length
+        g["outcomes"][r.outcome] += 1
+        rigs[r.rig] += 1
+        faulted += "fault" in r.extra
+        s = r.sync or {}
+        sync["ticks"] += int(s.get("ticks", 0))
+        sync["late_ticks"] += int(s.get("late_ticks", 0))
+        sync["missed_ticks"] += int(s.get("missed_ticks", 0))
+        for k, v in (s.get("stale") or {}).items():
+            sync["stale"][k] += int(v)
+        sync["lateness_ms_p99_max"] = max(sync["lateness_ms_p99_max"], float(s.get("lateness_ms_p99", 0.0)))
+    return {
+        "root": str(root),
+        "task": dinfo.get("task"),
+        "fps": info.get("fps"),
+        "episodes": info.get("total_episodes", 0),
+        "frames": info.get("total_frames", 0),
+        "duration_s": round(info.get("total_frames", 0) / fps, 3),
+        "sidecar_records": len(records),
+        "rigs": dict(rigs),
+        "faulted_kept": faulted,
+        "groups": [
+            {
+                "task": task,
+                "condition": label,
+                "split": split,
+                "episodes": g["episodes"],
+                "duration_s": round(g["frames"] / fps, 3),
+                "mean_episode_s": round(g["frames"] / fps / g["episodes"], 3),
+                "outcomes": dict(g["outcomes"]),
+            }
+            for (task, label, split), g in sorted(groups.items())
+        ],
+        "sync": {**sync, "stale": dict(sync["stale"])},
+    }
+
+
+def format_info(d: dict[str, Any]) -> str:
+    """The summary as a short table for the terminal."""
+    lines = [
+        f"{d['root']}: task {d['task']}, {d['episodes']} episodes, {d['frames']} frames "
+        f"({d['duration_s']:.1f} s at {d['fps']} Hz), rigs {d['rigs'] or '-'}",
+        f"  {'task':<11} {'condition':<26} {'split':<6} {'episodes':>8} {'total s':>9} {'mean s':>7}  outcomes",
+    ]
+    for g in d["groups"]:
+        outcomes = ", ".join(f"{k} {v}" for k, v in sorted(g["outcomes"].items()))
+        lines.append(
+            f"  {g['task']:<11} {g['condition']:<26} {g['split']:<6} {g['episodes']:>8} "
+            f"{g['duration_s']:>9.1f} {g['mean_episode_s']:>7.1f}  {outcomes}"
+        )
+    s = d["sync"]
+    stale = ", ".join(f"{k} {v}" for k, v in s["stale"].items() if v) or "none"
+    lines.append(
+        f"  sync: {s['ticks']} ticks, {s['late_ticks']} late, {s['missed_ticks']} missed, "
+        f"worst episode p99 lateness {s['lateness_ms_p99_max']:.2f} ms, stale samples: {stale}"
+    )
+    if d["sidecar_records"] != d["episodes"]:
+        lines.append(
+            f"  warning: {d['sidecar_records']} sidecar records for {d['episodes']} episodes: run tasa-dataset check"
+        )
+    if d["faulted_kept"]:
+        lines.append(f"  {d['faulted_kept']} faulted episodes kept (extra.fault in the sidecar)")
+    return "\n".join(lines)

@@ -1,0 +1,153 @@
+"""`tasa-rollout`: run a trained motion policy for every condition of a task and record labelled trials.
+
+    tasa-rollout --policy.path=ckpt/motion_rt_self --task=pencil --rig=sim --trials=10 --out=eval/pencil_rt_self
+    tasa-rollout --policy.path=ckpt/motion_rt_only --task=pencil --rig=real --config_path=rig.yaml \
+        --conditions='[{"diameter": 0.7, "angle": -20}]'
+
+On the simulated rig the outcome is the simulator's success predicate; on the real rig the hand returns
+to its home pose after each trial and the person at the rig is asked for the verdict.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+
+from tasa_data.cli import CliError, run_main
+from tasa_data.recorders.rig import RigConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MotionPolicyRef:
+    # Checkpoint folder of a trained tasa_motion policy (lerobot pretrained format).
+    path: str = ""
+
+
+@dataclass
+class RolloutConfig:
+    policy: MotionPolicyRef = field(default_factory=MotionPolicyRef)
+    # Task of the catalogue (pencil, coin, clip).
+    task: str = "pencil"
+    # "sim" (simulated world, predicate outcome) or "real" (the devices below, your verdict).
+    rig: str = "sim"
+    # Per-device backend and driver config for --rig=real, as for tasa-record (usually --config_path rig.yaml).
+    devices: RigConfig = field(default_factory=RigConfig)
+    # Trials per condition.
+    trials: int = 10
+    # JSON list of conditions, e.g. '[{"diameter": 0.7, "angle": -20}]'; empty: every condition of the task.
+    conditions: str = ""
+    # Evaluation dataset to write (created or appended).
+    out: str = "eval/rollout"
+    # Name of the policy in the success table; empty: from its variant (RT only, RT+Self, RT+Ext).
+    name: str = ""
+    # Ticks per trial; 0: the task's episode length.
+    steps: int = 0
+    seed: int = 0
+    sim_preset: str = "default"
+    log_level: str = "INFO"
+
+
+def _conditions(raw: str) -> list[dict] | None:
+    if not raw:
+        return None
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError as e:
+        raise CliError(f'--conditions is not valid JSON ({e}); e.g. \'[{{"diameter": 0.7, "angle": -20}}]\'') from None
+    if isinstance(value, dict):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(c, dict) for c in value):
+        raise CliError("--conditions must be a JSON list of objects, one per condition")
+    return value
+
+
+def _main(cfg: RolloutConfig) -> int:
+    from tasa_data.datasets.tasks import UnknownConditionError
+    from tasa_data.evaluation.policy_io import PolicyLoadError, load_motion_controller
+    from tasa_data.evaluation.rollout import (
+        VARIANT_NAMES,
+        RigTrialRunner,
+        RolloutError,
+        SimTrialRunner,
+        parse_conditions,
+        run_rollouts,
+    )
+
+    if not cfg.policy.path:
+        raise CliError("--policy.path is required: a trained tasa_motion checkpoint")
+    if cfg.trials <= 0:
+        raise CliError(f"--trials must be positive, got {cfg.trials}")
+    try:
+        conditions = parse_conditions(cfg.task, _conditions(cfg.conditions))
+        controller = load_motion_controller(cfg.policy.path)
+    except (UnknownConditionError, PolicyLoadError) as e:
+        raise CliError(str(e)) from None
+    profile = controller.policy.config.profile
+    name = cfg.name or VARIANT_NAMES.get(controller.variant, controller.variant or "policy")
+    steps = cfg.steps or None
+
+    def progress(msg: str) -> None:
+        print(msg, flush=True)
+
+    try:
+        if cfg.rig == "sim":
+            runner = SimTrialRunner(cfg.task, profile, cfg.sim_preset, steps)
+            summary = run_rollouts(
+                runner,
+                controller,
+                cfg.out,
+                cfg.task,
+                name,
+                conditions,
+                cfg.trials,
+                cfg.seed,
+                cfg.policy.path,
+                controller.variant,
+                profile,
+                progress=progress,
+            )
+        elif cfg.rig == "real":
+            summary = _run_real(cfg, controller, conditions, name, profile, steps, progress, RigTrialRunner)
+        else:
+            raise CliError(f"--rig={cfg.rig!r}: choose sim or real")
+    except RolloutError as e:
+        raise CliError(str(e)) from None
+    print(f"{name}: {summary.successes}/{summary.trials} successes; {len(summary.episodes)} episodes in {summary.root}")
+    return 0
+
+
+def _run_real(cfg, controller, conditions, name, profile, steps, progress, runner_cls):
+    from tasa_data.evaluation.rollout import run_rollouts
+    from tasa_data.recorders.rig import Rig, RigError
+
+    try:
+        with Rig(cfg.devices, profile=profile, task=cfg.task, condition=conditions[0], seed=cfg.seed) as rig:
+            rig.wait_ready()
+            runner = runner_cls(rig, cfg.task, profile, steps)
+            return run_rollouts(
+                runner,
+                controller,
+                cfg.out,
+                cfg.task,
+                name,
+                conditions,
+                cfg.trials,
+                cfg.seed,
+                cfg.policy.path,
+                controller.variant,
+                profile,
+                progress=progress,
+            )
+    except RigError as e:
+        raise CliError(str(e)) from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(_main, RolloutConfig, "tasa-rollout", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
