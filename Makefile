@@ -8,7 +8,7 @@ export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: venv test test-fast lint format demo bench fuzz soak clean
+.PHONY: venv test test-fast lint format demo bench fuzz crash-trials soak clean
 
 venv: $(STAMP)
 
@@ -32,12 +32,12 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not e2e"
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check tasa_data tests benchmarks
-	$(VENV)/bin/ruff format --check tasa_data tests benchmarks
+	$(VENV)/bin/ruff check tasa_data tests benchmarks reliability
+	$(VENV)/bin/ruff format --check tasa_data tests benchmarks reliability
 
 format: $(STAMP)
-	$(VENV)/bin/ruff check --fix tasa_data tests benchmarks
-	$(VENV)/bin/ruff format tasa_data tests benchmarks
+	$(VENV)/bin/ruff check --fix tasa_data tests benchmarks reliability
+	$(VENV)/bin/ruff format tasa_data tests benchmarks reliability
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
@@ -47,3 +47,12 @@ bench: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m tasa_data.demo $(DEMO_ARGS)
+
+fuzz: $(STAMP)
+	$(PY) reliability/fuzz.py $(FUZZ_ARGS)
+
+crash-trials: $(STAMP)
+	$(PY) reliability/crash_trials.py $(CRASH_ARGS)
+
+soak: $(STAMP)
+	$(PY) reliability/soak.py $(SOAK_ARGS)

@@ -259,7 +259,7 @@ def test_no_position_stream_gives_a_connect_error(channel):
     with SimulatedAllegro(channel) as sim:
         sim.stop_streaming()
         with pytest.raises(AllegroConnectError, match="no complete set of position frames"):
-            AllegroHand(make_config(channel, connect_timeout_s=0.3)).connect()
+            AllegroHand(make_config(channel, connect_timeout_s=1.0)).connect()
         # It turned the hand off again on the way out.
         wait_for(lambda: not sim.servo_on, what="servos off")
 

@@ -162,6 +162,8 @@ def test_reader_publishes_samples_and_health(make):
         assert h["reads"] >= 20 and h["failures"] == 0 and h["age_s"] < 5 and h["reading"]
         assert set(h["failures_by_id"]) == set(IDS)
     assert not leader.health()["reading"]
+    leader.connect(start_reader=False)  # the same port opens again after disconnect()
+    assert leader.read_once().seq == 1
 
 
 def test_failed_reads_never_publish_a_half_updated_vector(make):
@@ -313,7 +315,7 @@ def garbled():
 _status = st.builds(
     dxp.build_status, st.sampled_from((*IDS, 0, 0xFD)), st.integers(0, 255), st.binary(min_size=0, max_size=6)
 )
-_replies = st.lists(st.one_of(st.binary(max_size=30), _status), max_size=2 * N).map(b"".join)
+_replies = st.lists(st.one_of(st.binary(max_size=32), _status), max_size=2 * N).map(b"".join)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

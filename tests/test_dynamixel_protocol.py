@@ -70,14 +70,14 @@ def test_fake_answers_the_check_vector_sync_read():
 
 def test_fake_replies_in_request_order_and_skips_missing_ids():
     chain = FakeDynamixelChain([1, 2, 3, 4])
-    chain.set_positions([10, 20, 30, 40])
+    chain.set_positions([11, 21, 31, 41])
     chain.missing_ids = {2}
     ser = chain.serial()
     ser.write(dxp.sync_read_request(132, 4, [4, 2, 1, 3]))
     time.sleep(0.05)
     pkts = dxp.PacketParser().feed(_read_all(ser, 3 * 15))
     assert [p.id for p in pkts] == [4, 1, 3]
-    assert [int.from_bytes(p.data, "little") for p in pkts] == [40, 10, 30]
+    assert [int.from_bytes(p.data, "little") for p in pkts] == [41, 11, 31]
 
 
 def test_fake_write_read_ping_and_eeprom_lock():

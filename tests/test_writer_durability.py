@@ -83,7 +83,11 @@ def test_episodes_load_with_stock_lerobot_after_every_save_and_resume(tmp_path):
     assert item["task"] == "insert a lead"
 
     records = sidecar.read_episodes(root)
-    assert [(r.episode_index, r.length, r.split) for r in records] == [(0, 40, "train"), (1, 25, "train"), (2, 33, "test")]
+    assert [(r.episode_index, r.length, r.split) for r in records] == [
+        (0, 40, "train"),
+        (1, 25, "train"),
+        (2, 33, "test"),
+    ]
     assert records[2].condition == {"diameter": 0.9, "angle": 0}
     assert sidecar.read_dataset_info(root)["profile"] == DEFAULT_PROFILE.to_dict()
     assert load_ground_truth(root, 0)["contact"].shape == (40, DEFAULT_PROFILE.n_tips)

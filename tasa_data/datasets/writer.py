@@ -380,7 +380,12 @@ class RepairReport:
     @property
     def changed(self) -> bool:
         return bool(
-            self.replayed or self.completed or self.quarantined or self.removed_temp or self.sidecar_dropped or self.metadata_rebuilt
+            self.replayed
+            or self.completed
+            or self.quarantined
+            or self.removed_temp
+            or self.sidecar_dropped
+            or self.metadata_rebuilt
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -640,6 +645,15 @@ def repair(root: str | Path) -> RepairReport:
 # ----------------------------------------------------------------------------------------------------------
 
 
+def _warm_imports() -> None:
+    """Import what an append needs now: importing torch and datasets later, on the writer thread, would hold
+    the GIL for seconds while an episode is being recorded."""
+    import datasets  # noqa: F401
+    import pandas  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+    from lerobot.datasets import compute_stats, feature_utils, utils  # noqa: F401
+
+
 def _now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
@@ -697,6 +711,7 @@ class DatasetWriter:
             else:
                 self._create()
             sidecar.write_dataset_info(self.root, self._dataset_info())
+            _warm_imports()
             self._appender = _LeRobotAppender(self.root)
         except BaseException:
             self._release_lock()

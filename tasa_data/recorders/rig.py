@@ -102,7 +102,9 @@ class RigContext:
                         f"the sim backend needs tasa_data.sim.SimRig, which is not importable ({e}): "
                         "use --rig fake, or install the simulator"
                     ) from None
-            sim = SimRig(task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile)
+            sim = SimRig(
+                task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile
+            )
             sim.start()
             self.sim = sim
             self.cleanup.append(sim.stop)

@@ -23,8 +23,8 @@ class SimPreset:
 
     # ----- follower joint dynamics: a compliant PD settle (quasi-static, first order) -----
     # tau_pd = kp (q_cmd - q), saturated at the profile's PWM caps / pwm_per_nm; b qdot = tau_pd + tau_contact.
-    kp_nm_per_rad: float = 0.6  # PD stiffness (an Allegro kp of 720 PWM/rad at 1200 PWM per N m)
-    damping_nms_per_rad: float = 0.04  # viscous settle: free-motion time constant b / kp = 67 ms
+    kp_nm_per_rad: float = 1.0  # PD stiffness (an Allegro kp of 1200 PWM/rad at 1200 PWM per N m)
+    damping_nms_per_rad: float = 0.06  # viscous settle: free-motion time constant b / kp = 60 ms
     pwm_per_nm: float = 1200.0  # V4 at 12 V: PWM = torque * 1200 (hardware.md); caps the PD torque
 
     # ----- contact (tip capsules, Hertz-like) -----
@@ -72,7 +72,7 @@ class SimPreset:
     start_open_s: float = 1.0  # each episode starts with the fingers open and still (baseline capture)
 
     # ----- object tasks: scripted demonstration and physics -----
-    grip_squeeze_m: float = 0.010  # commanded overshoot of the pinch onto the held object
+    grip_squeeze_m: float = 0.015  # commanded overshoot of the pinch onto the held object
     hold_force_n: float = 0.15  # grip normal force below which the object counts as released
     grip_mu: float = 0.6  # tip-object friction: the push the grasp resists is grip_mu * 2 * Fn
     k_block_n_per_m: float = 2000.0  # stiffness of a blocked object against the target's rim
