@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from draccus.utils import DraccusException
+
 from tasa_data.log import setup_logging
 
 log = logging.getLogger(__name__)
@@ -26,6 +28,22 @@ def _coerce(raw: str) -> Any:
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw
+
+
+def _root_message(e: BaseException) -> str:
+    """The most specific message in an exception chain (draccus wraps a config's own ValueError)."""
+    messages = []
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        text = str(e).strip()
+        if text:
+            messages.append(text.splitlines()[-1])
+        e = e.__cause__ or e.__context__
+    if not messages:
+        return "invalid arguments"
+    # draccus' own wrapper says only "Couldn't instantiate ...": the config's reason is deeper.
+    return messages[-1] if messages[0].startswith("Couldn't instantiate") else messages[0]
 
 
 def fold_dict_args(argv: Sequence[str], prefixes: Sequence[str]) -> list[str]:
@@ -90,7 +108,10 @@ def run_main[T](
     """Parse, set up logging from the config's `log_level`, run, and turn errors into one-line exits."""
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        cfg = parse_config(config_class, argv, prog, dict_fields)
+        try:
+            cfg = parse_config(config_class, argv, prog, dict_fields)
+        except (ValueError, TypeError, DraccusException) as e:  # bad flags, config __post_init__ checks
+            raise CliError(_root_message(e)) from e
         setup_logging(getattr(cfg, "log_level", "INFO"))
         rc = main(cfg)
         return int(rc or 0)

@@ -3,9 +3,27 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 LOG_FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at emit time (tests and wrappers replace it)."""
+
+    _tasa = True
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
 
 
 def setup_logging(level: str | int = "INFO") -> None:
@@ -17,9 +35,8 @@ def setup_logging(level: str | int = "INFO") -> None:
         level = getattr(logging, name)
     root = logging.getLogger()
     if not any(getattr(h, "_tasa", False) for h in root.handlers):
-        handler = logging.StreamHandler()
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%H:%M:%S"))
-        handler._tasa = True  # type: ignore[attr-defined]
         root.addHandler(handler)
     root.setLevel(level)
     logging.getLogger("tasa_data").setLevel(level)

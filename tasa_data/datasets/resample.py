@@ -2,8 +2,8 @@
 
 Method: zero-order hold on the recorded tick times, no interpolation. For each output tick
 t_k = t_0 + k / fps (t_0: the episode's first recorded tick, `timing.tick_ns`), the output frame is the
-latest source frame recorded at or before t_k (+ a tolerance of a quarter source period, so that a frame
-stamped a few ms late for the tick it belongs to is not replaced by its predecessor). Every column of that
+latest source frame recorded at or before t_k (+ a tolerance of a quarter of the source period, or of the
+output period if shorter, so that a frame stamped a few ms late for its tick is not replaced by its predecessor). Every column of that
 frame is copied as it is: joints, tactile, action and the per-stream sample times; only `timing.tick_ns`
 becomes t_k, so sample ages stay honest.
 
@@ -64,7 +64,7 @@ def pick_frames(tick_ns: np.ndarray, fps: int, tolerance_ns: int | None = None) 
         raise DatasetEditError(f"timing.tick_ns goes backwards or repeats at frame {bad}: check the recording's clock")
     if tolerance_ns is None:
         period = float(np.median(np.diff(tick_ns))) if len(tick_ns) > 1 else 0.0
-        tolerance_ns = int(TOLERANCE_OF_SOURCE_PERIOD * period)
+        tolerance_ns = int(TOLERANCE_OF_SOURCE_PERIOD * min(period, 1e9 / fps))
     step = 10**9 // fps if 10**9 % fps == 0 else None
     count = int((tick_ns[-1] + tolerance_ns - tick_ns[0]) * fps // 10**9) + 1
     k = np.arange(count, dtype=np.int64)

@@ -42,6 +42,13 @@ def _axis_angle(axis: tuple[float, float, float], angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (3), broadcast; a faster np.cross for small batched arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
@@ -129,7 +136,7 @@ def taxel_surface(layout: np.ndarray, pitch_m: float, center_deg: float, radius:
     ty = up - (normal @ up)[:, None] * normal
     norm = np.linalg.norm(ty, axis=-1, keepdims=True)
     ty = np.where(norm > 1e-9, ty / np.maximum(norm, 1e-12), np.array([-1.0, 0.0, 0.0]))
-    tx = np.cross(ty, normal)
+    tx = cross(ty, normal)
     return pos, normal, tx, ty
 
 
@@ -152,6 +159,9 @@ class HandKinematics:
             list(range(i * JOINTS_PER_FINGER, (i + 1) * JOINTS_PER_FINGER)) for i in range(len(self.fingers))
         ]
         self._skews = [np.stack([_skew(np.asarray(a, dtype=np.float64)) for a in c.joint_axes]) for c in self.chains]
+        self._skews2 = [k @ k for k in self._skews]
+        self._offsets = [np.asarray(c.joint_offsets, dtype=np.float64) for c in self.chains]
+        self._tip_offsets = [np.asarray(c.tip_offset, dtype=np.float64) for c in self.chains]
         self._axes_local = [np.asarray(c.joint_axes, dtype=np.float64) for c in self.chains]
         self.tip_radius = np.array([c.tip_radius for c in self.chains])
         layout = profile.fingertips[0].layout_array()
@@ -171,20 +181,18 @@ class HandKinematics:
         tip_pos = np.empty((B, self.n_tips, 3))
         tip_rot = np.empty((B, self.n_tips, 3, 3))
         eye = np.eye(3)
+        sin, cos = np.sin(q), np.cos(q)
         for f, chain in enumerate(self.chains):
-            R = np.broadcast_to(chain.base_rot, (B, 3, 3)).copy()
-            p = np.broadcast_to(np.asarray(chain.base_pos), (B, 3)).copy()
+            R = chain.base_rot
+            p = np.asarray(chain.base_pos, dtype=np.float64)
             for j, col in enumerate(self.finger_cols[f]):
-                p = p + R @ np.asarray(chain.joint_offsets[j])
+                p = p + R @ self._offsets[f][j]
                 joint_pos[:, col] = p
                 joint_axis[:, col] = R @ self._axes_local[f][j]
-                K = self._skews[f][j]
-                s = np.sin(q[:, col])[:, None, None]
-                c = np.cos(q[:, col])[:, None, None]
-                Rj = eye + s * K + (1.0 - c) * (K @ K)
+                Rj = eye + sin[:, col, None, None] * self._skews[f][j] + (1.0 - cos[:, col, None, None]) * self._skews2[f][j]
                 R = R @ Rj
             tip_rot[:, f] = R
-            tip_pos[:, f] = p + R @ np.asarray(chain.tip_offset)
+            tip_pos[:, f] = p + R @ self._tip_offsets[f]
         z = tip_rot[..., :, 2]
         cap_a = tip_pos - self.capsule_length * z
         return KinState(q, joint_pos, joint_axis, tip_pos, tip_rot, cap_a, tip_pos.copy())
@@ -205,5 +213,5 @@ class HandKinematics:
         J = np.zeros((B, 3, self.n_joints))
         cols = self.finger_cols[tip]
         r = points[:, None, :] - state.joint_pos[:, cols]
-        J[:, :, cols] = np.cross(state.joint_axis[:, cols], r).transpose(0, 2, 1)
+        J[:, :, cols] = cross(state.joint_axis[:, cols], r).transpose(0, 2, 1)
         return J

@@ -26,7 +26,7 @@ import numpy as np
 
 from tasa_data.datasets.tasks import get_task
 from tasa_data.sim.contact import ContactModel
-from tasa_data.sim.kinematics import HandKinematics, KinState
+from tasa_data.sim.kinematics import HandKinematics, KinState, cross
 from tasa_data.sim.operator import pinch_library, project_to_separation
 from tasa_data.sim.presets import SimPreset
 
@@ -114,7 +114,7 @@ class ObjectTask:
         ang = self.par["angle"][:, None]
         self.a = _unit(np.cos(ang) * fr["w"] + np.sin(ang) * fr["v"])
         self.n_t = fr["u"]
-        self.s = _unit(np.cross(self.a, self.n_t))
+        self.s = _unit(cross(self.a, self.n_t))
         self.P_nominal = (
             fr["m"]
             + (self.par["protrusion"] + _APPROACH_GAP_M + self.par["off_a"])[:, None] * self.a
@@ -134,7 +134,7 @@ class ObjectTask:
         m = cT + (rT + 0.5 * (d - rI - rT))[:, None] * u
         z = st.tip_rot[:, self.i_idx, :, 2]
         w = _unit(z - _dot(z, u)[:, None] * u)
-        v = np.cross(u, w)
+        v = cross(u, w)
         return {"m": m, "u": u, "w": w, "v": v, "d": d, "cI": cI, "cT": cT}
 
     def axis(self, fr: dict, gamma: np.ndarray) -> np.ndarray:
