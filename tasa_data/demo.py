@@ -80,11 +80,9 @@ STEPS: list[Callable[[DemoPlan], None]] = [record_pencil, record_self_touch, sho
 
 
 def _default_rig() -> str:
-    try:
-        from tasa_data.sim import SimRig  # type: ignore[attr-defined]  # noqa: F401
-    except ImportError:
-        return "fake"
-    return "sim"
+    from tasa_data.recorders.rig import simrig_class
+
+    return "fake" if simrig_class() is None else "sim"
 
 
 def main(argv: list[str] | None = None) -> int:

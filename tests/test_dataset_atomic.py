@@ -109,7 +109,9 @@ def test_killed_relabel_of_condition_leaves_old_or_new(root, step, applied):
 
 def test_fallback_without_exchange_rolls_the_verified_copy_forward(root, monkeypatch):
     monkeypatch.setattr(atomic, "_renameat2_exchange", lambda a, b: False)
-    _killed_at("moved-old-aside", lambda: curate.delete_episodes(root, curate.EpisodeQuery(episodes=[1]), report=_quiet))
+    _killed_at(
+        "moved-old-aside", lambda: curate.delete_episodes(root, curate.EpisodeQuery(episodes=[1]), report=_quiet)
+    )
     assert not root.exists()  # the only moment the two-rename fallback leaves no dataset at the path
     done = recover(root)
     assert "completed" in done[0]
@@ -183,7 +185,9 @@ def test_sigkill_at_a_random_moment_from_another_process(root):
         """
     )
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     staging = atomic.staging_path(root)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None and not staging.exists():

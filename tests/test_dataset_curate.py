@@ -184,7 +184,7 @@ def test_cli_one_line_errors_and_dry_run(ds, tmp_path, capsys):
     assert "deleting 1 [1]" in capsys.readouterr().out
     assert load_stock(root).meta.total_episodes == len(SPECS)
     assert main(["relabel", f"--root={root}", "--episodes=[0]", "--set_outcome=meh"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("tasa-dataset relabel: error:") and "\n" not in err
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # lerobot may log its video-decoder warning first
+    assert err.startswith("tasa-dataset relabel: error:") and "expected one of success" in err
     assert main(["select", f"--root={tmp_path / 'nope'}", f"--output_root={tmp_path / 'o'}"]) == 2
     assert "no meta/info.json" in capsys.readouterr().err

@@ -4,7 +4,6 @@ loaded back with stock LeRobotDataset; faults stop the episode and leave saved e
 from __future__ import annotations
 
 import hashlib
-import importlib
 import time
 
 import numpy as np
@@ -16,7 +15,7 @@ from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.recorders.control import HeadlessControl
 from tasa_data.recorders.record_cli import main as record_main
-from tasa_data.recorders.rig import Rig, RigConfig, StreamBounds
+from tasa_data.recorders.rig import Rig, RigConfig, StreamBounds, simrig_class
 from tasa_data.recorders.session import RecordingSession, SessionSettings
 
 pytestmark = pytest.mark.e2e
@@ -25,11 +24,7 @@ PENCIL = {"diameter": 1.4, "angle": 10}  # a test cell of the catalogue
 
 
 def _has_simrig() -> bool:
-    try:
-        mod = importlib.import_module("tasa_data.sim")
-    except ImportError:
-        return False
-    return hasattr(mod, "SimRig")
+    return simrig_class() is not None
 
 
 def load(root):
@@ -78,7 +73,7 @@ def test_record_headless_on_the_fake_rig_loads_with_stock_lerobot(tmp_path):
     assert record_main(args) == 0
     check_recorded(root, 2, 15, PENCIL, "test", "fake")
     # Resuming is the normal path: the next session appends.
-    assert record_main(args[:-6] + ["--episodes", "1", "--root", str(root), "--log_level", "WARNING"]) == 0
+    assert record_main([*args[:-6], "--episodes", "1", "--root", str(root), "--log_level", "WARNING"]) == 0
     check_recorded(root, 3, 15, PENCIL, "test", "fake")
 
 

@@ -187,9 +187,8 @@ def test_repair_trims_a_torn_sidecar_line_and_quarantines_stray_files(tmp_path):
 
 def test_second_writer_on_the_same_dataset_is_refused(tmp_path):
     root = tmp_path / "ds"
-    with DatasetWriter(root, "pencil"):
-        with pytest.raises(DatasetBusyError, match="another process"):
-            DatasetWriter(root, "pencil").open()
+    with DatasetWriter(root, "pencil"), pytest.raises(DatasetBusyError, match="another process"):
+        DatasetWriter(root, "pencil").open()
     DatasetWriter(root, "pencil").open().close()
 
 
@@ -240,3 +239,30 @@ def test_async_writer_writes_on_its_own_thread(tmp_path):
             bad.result()
     assert saved == [0, 1, 2] and set(seen_threads) == {"dataset-writer"}
     assert load(root).num_episodes == 3
+
+
+def test_tasa_dataset_info_check_and_repair(tmp_path, capsys):
+    from tasa_data.datasets.cli import main as dataset_main
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root, "pencil") as w:
+        w.write_episode(make_frames(6, seed=0), EpisodeRecord(0, "pencil", dict(PENCIL)))
+        w.write_episode(make_frames(4, seed=1), EpisodeRecord(0, "pencil", {"diameter": 0.9, "angle": 0}))
+    assert dataset_main(["info", f"--root={root}", "--json=true"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["episodes"] == 2 and info["frames"] == 10
+    assert {(g["condition"], g["split"], g["episodes"]) for g in info["groups"]} == {
+        ("diameter=0.7 angle=-20", "train", 1),
+        ("diameter=0.9 angle=0", "test", 1),
+    }
+    assert dataset_main(["check", f"--root={root}"]) == 0
+    assert "OK" in capsys.readouterr().out
+
+    records = sidecar.read_episodes(root)
+    records[1].split = "train"  # disagrees with the catalogue
+    sidecar.write_episodes(root, records)
+    assert dataset_main(["check", f"--root={root}"]) == 1
+    assert "episode 1: split 'train', the catalogue says 'test'" in capsys.readouterr().out
+    assert dataset_main(["repair", f"--root={root}"]) == 0
+    assert "nothing to repair" in capsys.readouterr().out
+    assert dataset_main(["check", f"--root={tmp_path / 'missing'}"]) == 2

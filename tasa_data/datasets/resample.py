@@ -3,9 +3,9 @@
 Method: zero-order hold on the recorded tick times, no interpolation. For each output tick
 t_k = t_0 + k / fps (t_0: the episode's first recorded tick, `timing.tick_ns`), the output frame is the
 latest source frame recorded at or before t_k (+ a tolerance of a quarter of the source period, or of the
-output period if shorter, so that a frame stamped a few ms late for its tick is not replaced by its predecessor). Every column of that
-frame is copied as it is: joints, tactile, action and the per-stream sample times; only `timing.tick_ns`
-becomes t_k, so sample ages stay honest.
+output period if shorter, so that a frame stamped a few ms late for its tick is not replaced by its
+predecessor). Every column of that frame is copied as it is: joints, tactile, action and the per-stream
+sample times; only `timing.tick_ns` becomes t_k, so sample ages stay honest.
 
 Why not interpolate: the toolkit's 10 Hz recorder is itself a zero-order-hold sampler (each tick takes the
 latest sample of every stream), so this reproduces what a 10 Hz recording would have held. Interpolation

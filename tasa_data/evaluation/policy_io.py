@@ -32,7 +32,9 @@ def torch_device() -> Any:
 
 def load_pretrained(path: str | Path, expect: tuple[str, ...] = ()) -> Any:
     """A TaSA lerobot policy from a checkpoint folder (config.json + model.safetensors), in eval mode."""
-    import tasa_data.policies  # noqa: F401  (registers the plugin policy types)
+    # Importing the configuration modules registers the plugin policy types with lerobot.
+    import tasa_data.policies.configuration_tasa_motion
+    import tasa_data.policies.configuration_tasa_selftouch  # noqa: F401
 
     path = Path(path)
     if not (path / "config.json").exists():

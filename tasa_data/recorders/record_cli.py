@@ -75,6 +75,8 @@ class RecordConfig:
     seed: int = 0
     # Progress line period (s).
     progress_every_s: float = 1.0
+    # SCHED_FIFO priority for the tick thread (Linux, needs CAP_SYS_NICE); 0 keeps normal scheduling.
+    realtime_priority: int = 0
     log_level: str = "INFO"
 
 
@@ -138,6 +140,7 @@ def record(cfg: RecordConfig) -> int:
         max_faults=cfg.max_faults,
         progress_every_s=cfg.progress_every_s,
         seed=cfg.seed,
+        realtime_priority=cfg.realtime_priority,
     )
 
     def on_saved(index, record):

@@ -92,16 +92,11 @@ class RigContext:
 
     def get_sim(self) -> Any:
         if self.sim is None:
-            try:
-                from tasa_data.sim import SimRig  # type: ignore[attr-defined]
-            except ImportError:
-                try:
-                    from tasa_data.sim.rig import SimRig  # type: ignore[no-redef]
-                except ImportError as e:
-                    raise RigError(
-                        f"the sim backend needs tasa_data.sim.SimRig, which is not importable ({e}): "
-                        "use --rig fake, or install the simulator"
-                    ) from None
+            SimRig = simrig_class()
+            if SimRig is None:
+                raise RigError(
+                    "the sim backend needs tasa_data.sim.rig.SimRig, which is not importable: use --rig fake"
+                )
             sim = SimRig(
                 task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile
             )
@@ -109,6 +104,18 @@ class RigContext:
             self.sim = sim
             self.cleanup.append(sim.stop)
         return self.sim
+
+
+def simrig_class() -> Any:
+    """The simulated world's `SimRig` class, or None when the simulator is not installed."""
+    for module in ("tasa_data.sim", "tasa_data.sim.rig"):
+        try:
+            mod = __import__(module, fromlist=["SimRig"])
+        except ImportError:
+            continue
+        if hasattr(mod, "SimRig"):
+            return mod.SimRig
+    return None
 
 
 Factory = Callable[[RigContext, Any], Any]
@@ -151,7 +158,7 @@ def _xela_real(ctx: RigContext, cfg: XelaConfig):
 
 # ----- fake: the wire-level fakes on loopback, with a scripted operator on the leader -----
 _channel_ids = itertools.count()
-FAKE_ALLEGRO_WATCHDOG_S = 0.25
+FAKE_ALLEGRO_WATCHDOG_S = 1.0
 
 
 def fake_leader_calibration(profile: HandProfile, ids: tuple[int, ...]):
@@ -242,7 +249,9 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
 def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
     from tasa_data.drivers.allegro import AllegroHand
 
-    return AllegroHand(ctx.get_sim().allegro_config(), profile=ctx.profile)
+    cfg = ctx.get_sim().allegro_config()
+    cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)  # the simulated hand is a Python thread too
+    return AllegroHand(cfg, profile=ctx.profile)
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):

@@ -46,6 +46,7 @@ class SessionSettings:
     ready_timeout_s: float = 5.0
     progress_every_s: float = 1.0
     seed: int = 0
+    realtime_priority: int = 0  # SCHED_FIFO priority of the tick thread (0: normal scheduling)
 
 
 @dataclass
@@ -170,6 +171,7 @@ class RecordingSession:
             on_tick,
             late_after_s=s.late_after_s,
             fault_after_s=s.fault_after_s,
+            realtime_priority=s.realtime_priority,
         )
         sync.start(s.episode_frames)
         command = None

@@ -10,6 +10,7 @@ error, ends the run with a fault naming it. The thread never touches disk or log
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -154,6 +155,7 @@ class Synchronizer:
         fault_after_s: float | Mapping[str, float] = 0.5,
         spin_s: float = 0.002,
         clock: Callable[[], int] = time.monotonic_ns,
+        realtime_priority: int = 0,
     ) -> None:
         if not fps > 0:
             raise ValueError(f"fps must be positive, got {fps}")
@@ -178,6 +180,9 @@ class Synchronizer:
         self.stats = SyncStats(self.fps, tuple(names), 0, self.late_after_ns)
         self.t0_ns: int | None = None
         self._done = threading.Event()
+        # SCHED_FIFO priority for the tick thread (Linux; needs CAP_SYS_NICE); 0 keeps the normal scheduler.
+        self.realtime_priority = int(realtime_priority)
+        self.priority_applied = False
 
     # ----- control -----
     def start(self, n_ticks: int | None, t0_ns: int | None = None) -> Synchronizer:
@@ -219,6 +224,12 @@ class Synchronizer:
 
     def run(self, n_ticks: int | None, t0_ns: int | None = None) -> SyncStats:
         """Tick in the calling thread until n_ticks were emitted, stop() or a fault; returns the stats."""
+        if self.realtime_priority > 0 and hasattr(os, "sched_setscheduler"):
+            try:  # pid 0 is the calling thread on Linux
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+                self.priority_applied = True
+            except OSError:
+                self.priority_applied = False
         try:
             return self._run(n_ticks, t0_ns)
         finally:

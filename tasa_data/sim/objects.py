@@ -33,8 +33,13 @@ from tasa_data.sim.presets import SimPreset
 MM = 1e-3
 _ORIENT_SCALE_M = 0.03  # weight of orientation against position in the demonstration's control
 _SLOT_OFFSET_M = {"left": -0.006, "middle": 0.0, "right": 0.006}
-_CLIP_OFFSET_M = {"front": (0.006, 0.004), "middle": (0.0, 0.0), "back": (-0.006, -0.002)}  # (along edge, outward)
-_APPROACH_GAP_M = 0.006  # nominal gap between the leading point and the entrance at the grasp pose
+_CLIP_OFFSET_M = {"front": (0.006, 0.002), "middle": (0.0, 0.0), "back": (-0.006, -0.002)}  # (along edge, outward)
+# Operator error multiplier by position: the paper's failures concentrate at the left slot (edges grazed) and
+# the clip's front position (pushed only partway); the simulator puts that difficulty in the operator's aim.
+_POSITION_DIFFICULTY = {"left": 1.6, "right": 1.1, "front": 1.8, "middle": 1.0, "back": 1.0}
+_APPROACH_GAP_M = 0.006
+# The pencil's 0 deg axis is turned this much from the grasp's link axis, centring +-20 deg in the reach.
+_ANGLE_CENTRE_RAD = float(np.deg2rad(8.0))  # nominal gap between the leading point and the entrance at the grasp pose
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -57,6 +62,7 @@ def trial_parameters(task: str, condition: dict, preset: SimPreset) -> dict[str,
             thickness=d, protrusion=0.014, c_s=clearance, c_n=clearance, pitch_tol=np.deg2rad(8.0), roll_tol=inf,
             depth_req=0.004, f0=0.05, k_in=0.0, f_break=preset.lead_break_n * (d / MM) ** 3,
             angle=np.deg2rad(float(cond["angle"])), off_s=0.0, off_a=0.0, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) / (d / MM),
+            aim=1.0,
         )  # fmt: skip
     if task == "coin":
         dia, thick = (v * MM for v in spec.extra["coins_mm"][cond["coin"]])
@@ -66,6 +72,7 @@ def trial_parameters(task: str, condition: dict, preset: SimPreset) -> dict[str,
             pitch_tol=np.deg2rad(15.0), roll_tol=float(np.arcsin(min(1.0, (slot_w - thick + 2 * preset.chamfer_m) / (dia / 2)))),
             depth_req=0.6 * dia, f0=0.1, k_in=0.0, f_break=inf, angle=0.0,
             off_s=_SLOT_OFFSET_M[cond["slot"]], off_a=0.0, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) * 0.5,
+            aim=_POSITION_DIFFICULTY[cond["slot"]],
         )  # fmt: skip
     if task == "clip":
         length = spec.extra["clip_length_mm"][cond["size"]] * MM
@@ -74,6 +81,7 @@ def trial_parameters(task: str, condition: dict, preset: SimPreset) -> dict[str,
             thickness=0.002, protrusion=0.45 * length, c_s=0.02, c_n=0.0009, pitch_tol=np.deg2rad(12.0),
             roll_tol=np.deg2rad(10.0), depth_req=0.3 * length, f0=0.2, k_in=25.0 if length < 0.04 else 18.0,
             f_break=inf, angle=0.0, off_s=off_s, off_a=off_a, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) * 0.5,
+            aim=_POSITION_DIFFICULTY[cond["position"]],
         )  # fmt: skip
     raise ValueError(f"task {task!r} has no object in the simulator (object tasks: pencil, coin, clip)")
 
@@ -111,7 +119,7 @@ class ObjectTask:
         )
         # Nominal target from the grasp pose: the axis turned by the condition's angle about u, offsets applied.
         fr = self.frame(kin.fk(self.q_grasp))
-        ang = self.par["angle"][:, None]
+        ang = self.par["angle"][:, None] + _ANGLE_CENTRE_RAD
         self.a = _unit(np.cos(ang) * fr["w"] + np.sin(ang) * fr["v"])
         self.n_t = fr["u"]
         self.s = _unit(cross(self.a, self.n_t))
@@ -283,25 +291,31 @@ class ScriptedDemo:
         self.gamma_seen = np.empty(B)
         self.P_seen = np.empty((B, 3))
         self.a_seen = np.empty((B, 3))
-        ang_sigma = np.deg2rad(p.operator_ang_sigma_deg + p.operator_ang_per_20deg * np.abs(np.rad2deg(obj.par["angle"])) / 20.0)
+        self.roll_seen = np.zeros(B)  # the roll (u . s) the operator believes is zero
+        self.roll_weight = np.where(np.isfinite(obj.par["roll_tol"]), _ORIENT_SCALE_M, 0.0)  # leads are round
+        ang_sigma = obj.par["aim"] * np.deg2rad(
+            p.operator_ang_sigma_deg + p.operator_ang_per_20deg * np.abs(np.rad2deg(obj.par["angle"])) / 20.0
+        )
         for i, rng in enumerate(obj.rngs):
             self.gamma_seen[i] = obj.gamma[i] * p.perceive_frac
-            e = rng.normal(0.0, p.operator_pos_sigma_m, size=2)
+            e = rng.normal(0.0, p.operator_pos_sigma_m * obj.par["aim"][i], size=2)
             self.P_seen[i] = obj.P[i] + e[0] * obj.s[i] + e[1] * obj.n_t[i]
             tilt = rng.normal(0.0, ang_sigma[i], size=2)
             self.a_seen[i] = _unit(obj.a[i] + tilt[0] * obj.s[i] + tilt[1] * obj.n_t[i])
+            self.roll_seen[i] = np.sin(rng.normal(0.0, ang_sigma[i]))
         self.q_cmd = obj.q_grasp_cmd.copy()
         self.start: dict | None = None
         self.sep_target = obj.par["thickness"] - p.grip_squeeze_m
 
     def _task_space(self, q: np.ndarray) -> np.ndarray:
-        """[leading point (3), scaled axis (3), tip separation (1)] as the operator sees them: (B, 7)."""
+        """[leading point (3), scaled axis (3), tip separation (1), scaled roll (1)] as the operator sees them."""
         obj = self.obj
         fr = obj.frame(obj.kin.fk(q))
         L = obj.leading_point(fr, self.gamma_seen, obj.protrusion)
         o = obj.axis(fr, self.gamma_seen)
         rI, rT = obj.kin.tip_radius[obj.i_idx], obj.kin.tip_radius[obj.i_thb]
-        return np.hstack([L, _ORIENT_SCALE_M * o, (fr["d"] - rI - rT)[:, None]])
+        roll = self.roll_weight * _dot(fr["u"], obj.s)
+        return np.hstack([L, _ORIENT_SCALE_M * o, (fr["d"] - rI - rT)[:, None], roll[:, None]])
 
     def command(self, world, t: float) -> np.ndarray:
         self.calls += 1
@@ -324,18 +338,26 @@ class ScriptedDemo:
             o_star = self.a_seen
         sep_star = self.sep_target + (0.012 if t >= T[3] else 0.0)
         x_cmd = self._task_space(self.q_cmd)
-        err = np.hstack([L_star - x_meas[:, :3], _ORIENT_SCALE_M * o_star - x_meas[:, 3:6], (sep_star - x_cmd[:, 6])[:, None]])
+        err = np.hstack(
+            [
+                L_star - x_meas[:, :3],
+                _ORIENT_SCALE_M * o_star - x_meas[:, 3:6],
+                (sep_star - x_cmd[:, 6])[:, None],
+                (self.roll_weight * self.roll_seen - x_meas[:, 7])[:, None],
+            ]
+        )
         if t >= T[3]:
             err[:, :6] = 0.0  # releasing: only open the pinch
+            err[:, 7] = 0.0
         n = self.q_cmd.shape[1]
         h = 1e-4
-        J = np.empty((B, 7, n))
+        J = np.empty((B, x_cmd.shape[1], n))
         for j in range(n):
             dq = self.q_cmd.copy()
             dq[:, j] += h
             J[:, :, j] = (self._task_space(dq) - x_cmd) / h
         lam = 1e-5
-        JJt = J @ J.transpose(0, 2, 1) + lam * np.eye(7)
+        JJt = J @ J.transpose(0, 2, 1) + lam * np.eye(x_cmd.shape[1])
         step = np.einsum("bji,bj->bi", J, np.linalg.solve(JJt, err[..., None])[..., 0])
         step *= 0.6
         norm = np.linalg.norm(step, axis=-1, keepdims=True)

@@ -1,0 +1,283 @@
+"""The simulated rig: the world behind the three wire-level fakes, so the real drivers run unchanged.
+
+`SimRig` owns a fake Dynamixel chain (the leader, moved by the simulated operator through the leader
+calibration's `follower_to_counts`), a `SimulatedAllegro` on its own virtual CAN channel (its joint
+dynamics include the world's contact torque through `set_external_torque`), and a `FakeXelaServer`
+whose frames are the world's taxel counts for the simulated hand's true joints. The recorder builds its
+drivers from `leader_config()` + `leader_serial()`, `allegro_config()` and `xela_config()` exactly as for a
+real rig, and reads the simulator's ground truth beside them (`ground_truth()`).
+
+Threads (owned and stopped by the rig): `sim-world` steps objects and the sensor at the tactile rate,
+`sim-operator` keeps the operator's plan ahead of real time; the fakes run their own.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from tasa_data.datasets.tasks import get_task
+from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.sim.operator import Operator
+from tasa_data.sim.presets import SimPreset, get_preset
+from tasa_data.sim.world import World
+
+log = logging.getLogger(__name__)
+
+_PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
+_PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
+_LEADER_BAUD = 1_000_000
+
+
+class SimRig:
+    """A simulated TaSA rig: leader, Allegro and XELA fakes driven by one simulated world."""
+
+    def __init__(
+        self,
+        task: str = "self_touch",
+        condition: dict | None = None,
+        preset: str | SimPreset = "default",
+        seed: int = 0,
+        profile: HandProfile = DEFAULT_PROFILE,
+    ):
+        self.task = get_task(task)
+        self.condition = self.task.validate(condition)
+        self.preset = get_preset(preset)
+        self.profile = profile
+        self.seed = int(seed)
+        self._lock = threading.RLock()  # guards the world (objects, sensor) against the fakes' threads
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._tmp = Path(tempfile.mkdtemp(prefix="tasa-simrig-"))
+        self.channel = f"tasa-sim-{uuid.uuid4().hex[:12]}"  # one virtual CAN channel per rig instance
+        self._operator_enabled = True
+        self._started = False
+        self._build_world(self.seed)
+        self._build_fakes()
+
+    # ----- construction -----
+    def _build_world(self, seed: int) -> None:
+        self.world = World(1, self.profile, self.preset, seeds=[seed], task=self.task.name, conditions=[self.condition])
+        self.world.reset()
+        self._demo = None
+        self._plan = np.asarray(self.world.q_cmd.copy())  # (K, n) follower targets at command_hz
+        self._plan_lock = threading.Lock()
+        if self.world.objects is not None:
+            from tasa_data.sim.objects import ScriptedDemo
+
+            self._demo = ScriptedDemo(self.world, self.task.episode_steps / 10.0)
+            self._operator = None
+        else:
+            self._operator = Operator(self.profile, self.preset, self.world.rngs["operator"][0])
+            self._plan = self._operator.plan(_PLAN_CHUNK_S, start=self.profile.home_pose)
+        self._target = self._plan[0].copy()  # the leader's current follower target
+        self._t0 = time.monotonic()
+        zeros = np.zeros((1, *self.profile.tactile_shape))
+        self._raw = self.world.sensor.read(zeros)[0]
+        self._gt = self._ground_truth_of(None)
+
+    def _build_fakes(self) -> None:
+        from tasa_data.drivers.fake.allegro import SimulatedAllegro
+        from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+        from tasa_data.drivers.fake.xela import FakeXelaServer
+        from tasa_data.drivers.leader_calibration import LeaderCalibration
+
+        prof = self.profile
+        self.leader_ids = tuple(range(1, prof.n_joints + 1))
+        self.chain = FakeDynamixelChain(self.leader_ids, seed=self.seed)
+        # A calibration like tasa-calibrate's: horns at 180 deg (count 2048) for follower 0, same direction.
+        self.calibration = LeaderCalibration(
+            id=f"sim-{self.seed}",
+            signs=(1.0,) * prof.n_joints,
+            offsets=(float(np.pi),) * prof.n_joints,
+            scales=(1.0,) * prof.n_joints,
+            servo_ids=self.leader_ids,
+            joint_names=prof.joint_names,
+        )
+        self.calibration_path = self.calibration.save(self._tmp / "leader_calibration.json")
+        self.chain.set_position_source(self._leader_counts)
+        self.allegro = SimulatedAllegro(
+            self.channel, interface="virtual", handedness=prof.handedness, profile=prof,
+            initial_q=prof.expand_targets(self.world.q[0]), seed=self.seed,
+        )  # fmt: skip
+        self.allegro.set_external_torque(self._external_torque)
+        self.xela = FakeXelaServer(
+            layout="per_tip", rate_hz=self.preset.tactile_hz, source=self._xela_source, profile=prof, seed=self.seed
+        )
+
+    # ----- hooks the fakes call (their threads) -----
+    def _leader_counts(self, t: float) -> list[int]:
+        if self._operator_enabled:
+            with self._plan_lock:
+                if self._demo is not None:
+                    target = self._target
+                else:
+                    k = int((t - self._t0) * self.preset.command_hz)
+                    target = self._plan[min(max(k, 0), len(self._plan) - 1)]
+                self._target = target
+        return [int(c) for c in self.calibration.follower_to_counts(self._target)]
+
+    def _active(self, v16: np.ndarray) -> np.ndarray:
+        return np.asarray(v16, dtype=np.float64)[list(self.profile.active_joint_indices)]
+
+    def _external_torque(self, q16: np.ndarray, qdot16: np.ndarray) -> np.ndarray:
+        with self._lock:
+            tau, _ = self.world.contact_torque(self._active(q16)[None], self._active(qdot16)[None])
+        out = np.zeros(len(q16))
+        out[list(self.profile.active_joint_indices)] = tau[0]
+        return out
+
+    def _xela_source(self, t: float) -> np.ndarray:
+        return self._raw
+
+    # ----- threads -----
+    def _world_loop(self) -> None:
+        period = 1.0 / self.preset.tactile_hz
+        next_t = time.monotonic()
+        last = next_t
+        while not self._stop.is_set():
+            now = time.monotonic()
+            dt = min(max(now - last, 1e-4), 0.05)
+            last = now
+            with self._lock:
+                w = self.world
+                w.q = self._active(self.allegro.q)[None]
+                w.qdot = self._active(self.allegro.qdot)[None]
+                w.t = now - self._t0
+                if w.objects is not None:
+                    w.objects.update(w.kin.fk(w.q), dt)
+                obs = w.observe(sensor_dt=dt)
+                if self._demo is not None and self._operator_enabled:
+                    target = self._demo.command(w, w.t)
+                    with self._plan_lock:
+                        self._target = np.asarray(target[0]).copy()
+                self._raw = obs.raw[0]
+                self._gt = self._ground_truth_of(obs)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -0.5:  # far behind (a loaded host): skip ahead instead of bursting
+                next_t = time.monotonic()
+            self._stop.wait(max(0.0, delay))
+
+    def _operator_loop(self) -> None:
+        while not self._stop.wait(1.0):
+            if self._operator is None:
+                continue
+            with self._plan_lock:
+                left = len(self._plan) / self.preset.command_hz - (time.monotonic() - self._t0)
+                last = self._plan[-1].copy()
+            if left < _PLAN_AHEAD_S:
+                more = self._operator.plan(_PLAN_CHUNK_S, start=last)
+                with self._plan_lock:
+                    self._plan = np.concatenate([self._plan, more])
+
+    def _ground_truth_of(self, obs) -> dict:
+        n = self.profile.n_tactile
+        if obs is None:
+            tips = self.profile.n_tips
+            return {
+                "contact": np.zeros(tips, dtype=bool),
+                "external_contact": np.zeros(tips, dtype=bool),
+                "self_force": np.zeros(n, dtype=np.float32),
+                "external_force": np.zeros(n, dtype=np.float32),
+                "timestamp_ns": time.monotonic_ns(),
+            }
+        return {
+            "contact": obs.contact[0].copy(),
+            "external_contact": obs.external_contact[0].copy(),
+            "self_force": obs.self_counts[0].reshape(n).astype(np.float32),
+            "external_force": obs.external_counts[0].reshape(n).astype(np.float32),
+            "timestamp_ns": time.monotonic_ns(),
+        }
+
+    # ----- lifecycle -----
+    def start(self) -> SimRig:
+        if self._started:
+            return self
+        self._stop.clear()
+        self.xela.start()
+        self.allegro.start()
+        self._t0 = time.monotonic()
+        for name, fn in (("sim-world", self._world_loop), ("sim-operator", self._operator_loop)):
+            th = threading.Thread(target=fn, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+        self._started = True
+        log.info("simulated rig started: task %s, preset %s, seed %d, CAN channel %s, XELA %s",
+                 self.task.name, self.preset.name, self.seed, self.channel, self.xela.url)  # fmt: skip
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        self._threads.clear()
+        if self._started:
+            self.allegro.stop()
+            self.xela.stop()
+        self._started = False
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self) -> SimRig:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ----- what the recorder builds its drivers from -----
+    def leader_config(self):
+        """DynamixelLeaderConfig for the fake chain (use with `leader_serial()`)."""
+        from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
+
+        return DynamixelLeaderConfig(
+            port="sim://leader", baudrate=_LEADER_BAUD, ids=self.leader_ids, read_hz=200.0,
+            calibration_path=str(self.calibration_path), latency_timer_ms=1.0,
+        )  # fmt: skip
+
+    def leader_serial(self):
+        """The fake serial object for `DynamixelLeader(config, serial=...)`."""
+        return self.chain.serial()
+
+    def allegro_config(self):
+        """AllegroConfig on this rig's own virtual CAN channel."""
+        from tasa_data.drivers.allegro import AllegroConfig
+
+        return AllegroConfig(interface="virtual", channel=self.channel, handedness=self.profile.handedness)
+
+    def xela_config(self):
+        """XelaConfig pointing at this rig's fake XELA server (start the rig first: the port is chosen then)."""
+        from tasa_data.drivers.xela import XelaConfig
+
+        return XelaConfig(url=self.xela.url, fingertip_map="per_tip")
+
+    # ----- simulator side -----
+    def ground_truth(self) -> dict:
+        """Latest ground truth: `contact`, `external_contact` (tips,), noiseless `self_force` and
+        `external_force` (n_tactile, counts like observation.tactile), `timestamp_ns` (monotonic)."""
+        with self._lock:
+            return dict(self._gt)
+
+    def reset_episode(self, seed: int | None = None) -> None:
+        """A new operator episode / object trial (seed: the episode's; default the next one)."""
+        self.seed = self.seed + 1 if seed is None else int(seed)
+        with self._lock, self._plan_lock:
+            self._build_world(self.seed)
+            if self.world.objects is not None:
+                self.allegro.set_q(self.profile.expand_targets(self.world.q[0]))
+
+    def set_operator_enabled(self, enabled: bool) -> None:
+        """Off: the leader holds still where it is (policy rollouts command the hand directly)."""
+        self._operator_enabled = bool(enabled)
+
+    def success(self) -> bool | None:
+        """The object task's success predicate so far (None for self-touch)."""
+        with self._lock:
+            s = self.world.success()
+        return None if s is None else bool(s[0])
