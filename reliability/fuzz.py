@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: make the `reliability` package importable
     sys.path.insert(0, str(ROOT))
 
-from reliability.fuzz_targets import TARGETS, PropertyViolation  # noqa: E402
+from reliability.fuzz_targets import TARGETS, PropertyViolationError  # noqa: E402
 
 DEFAULT_N = 100_000
 RESULTS = ROOT / "reliability" / "results"
@@ -55,7 +55,7 @@ def fuzz_target(name: str, n: int, seed: int = 0) -> dict:
             data = corpus[i] if i < len(target.seeds) else target.mutate(rng, rng.choice(corpus), corpus)
             try:
                 label = target.run(data)
-            except PropertyViolation as e:
+            except PropertyViolationError as e:
                 label, kind, exc = "failure:property", _failure_kind(e), e
             except Exception as e:  # RecursionError included: every escape is a finding
                 label, kind, exc = "failure:unhandled", _failure_kind(e), e

@@ -37,7 +37,7 @@ from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 Mutator = Callable[[random.Random, bytes, list[bytes]], bytes]
 
 
-class PropertyViolation(AssertionError):
+class PropertyViolationError(AssertionError):
     """A parser accepted an input but what it returned breaks a documented property."""
 
 
@@ -109,25 +109,50 @@ def _position_bytes(counts: int) -> bytes:
     return dxp.to_int32(counts).to_bytes(4, "little", signed=True)
 
 
+class LeaderReplyHarness:
+    """A connected `DynamixelLeader` whose Sync Read replies are whatever bytes the caller gives.
+
+    The leader connects to a fake chain (pings, configuration), then the harness swaps the SDK port's
+    serial line for a `ReplySerial`; `read(reply)` is one `read_once()` through dynamixel-sdk's
+    GroupSyncRead and the driver's decoding. All reply bytes are available at once, so the SDK's packet
+    timeout is answered "expired" as soon as it asks: a packet still short then never completes.
+    """
+
+    def __init__(self, profile: HandProfile = DEFAULT_PROFILE) -> None:
+        from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
+        from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+
+        cfg = DynamixelLeaderConfig(
+            port="fuzz", read_hz=0, max_consecutive_failures=10**9, max_stale_s=1e9, latency_timer_ms=1.0
+        )
+        self.ids = cfg.resolved_ids(profile)
+        self.leader = DynamixelLeader(
+            cfg, serial=FakeDynamixelChain(self.ids, realtime=False).serial(), profile=profile
+        )
+        self.leader.connect(start_reader=False)
+        self.line = ReplySerial()
+        port = self.leader._port
+        port.ser = self.line
+        port.isPacketTimeout = lambda: True
+
+    def failures_by_kind(self) -> dict[str, int]:
+        return dict(self.leader._failures_by_kind)
+
+    def read(self, reply: bytes):
+        """The LeaderSample decoded from `reply`, or None (a counted failure)."""
+        self.line.reply = reply
+        return self.leader.read_once()
+
+    def close(self) -> None:
+        self.leader.disconnect()
+
+
 def dynamixel_status_target(profile: HandProfile = DEFAULT_PROFILE, seed: int = 0) -> Target:
     """Sync Read replies into the leader driver, through dynamixel-sdk, as `read_once()` sees them."""
     from tasa_data.drivers import dynamixel_protocol as dxp
-    from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
-    from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
 
-    cfg = DynamixelLeaderConfig(
-        port="fuzz", read_hz=0, max_consecutive_failures=10**9, max_stale_s=1e9, latency_timer_ms=1.0
-    )
-    ids = cfg.resolved_ids(profile)
-    chain = FakeDynamixelChain(ids, realtime=False)
-    leader = DynamixelLeader(cfg, serial=chain.serial(), profile=profile)
-    leader.connect(start_reader=False)
-    line = ReplySerial()
-    port = leader._port  # the harness swaps the SDK port's serial line for the fuzzed replies
-    port.ser = line
-    # All reply bytes are there at once: a packet still short after reading them never completes.
-    port.isPacketTimeout = lambda: True
-
+    h = LeaderReplyHarness(profile)
+    ids = h.ids
     rng = random.Random(seed)
     seeds = []
     for _ in range(6):
@@ -138,22 +163,18 @@ def dynamixel_status_target(profile: HandProfile = DEFAULT_PROFILE, seed: int = 
     seeds.append(b"\x00\xff\xff" + seeds[0])
 
     def run(data: bytes) -> str:
-        before = dict(leader._failures_by_kind)
-        line.reply = data
-        sample = leader.read_once()
+        before = h.failures_by_kind()
+        sample = h.read(data)
         if sample is None:
-            after = leader._failures_by_kind
+            after = h.failures_by_kind()
             kinds = [k for k in after if after[k] != before.get(k, 0)]
             return "rejected:" + (kinds[0] if kinds else "unknown")
         if sample.counts.shape != (len(ids),):
-            raise PropertyViolation(f"sample has {sample.counts.shape} counts for {len(ids)} servos")
+            raise PropertyViolationError(f"sample has {sample.counts.shape} counts for {len(ids)} servos")
         return "accepted"
 
-    def close() -> None:
-        leader.disconnect()
-
     tokens = (b"\xff\xff\xfd\x00", b"\x55", b"\xff\xff\xfd\xfd", bytes([ids[0]]))
-    return Target("dynamixel_status", seeds, run, _byte_mutator(tokens), close)
+    return Target("dynamixel_status", seeds, run, _byte_mutator(tokens), h.close)
 
 
 def dynamixel_packets_target(seed: int = 0) -> Target:
@@ -182,7 +203,7 @@ def dynamixel_packets_target(seed: int = 0) -> Target:
         for p in packets:
             again = dxp.PacketParser().feed(dxp.build_packet(p.id, p.instruction, p.params))
             if len(again) != 1 or again[0] != p:
-                raise PropertyViolation(f"packet {p} does not round-trip through build_packet")
+                raise PropertyViolationError(f"packet {p} does not round-trip through build_packet")
         if packets:
             return "accepted"
         if parser.crc_errors:
@@ -292,7 +313,7 @@ def decode_hand_frame(msg, device_id: int = 0) -> str:
     if msg_id in proto.FINGER_POSE_IDS:
         q = proto.decode_finger_pose(data)
         if len(q) != proto.JOINTS_PER_FINGER or not all(math.isfinite(x) and abs(x) < 3.0 for x in q):
-            raise PropertyViolation(f"FINGER_POSE decoded to {q}")
+            raise PropertyViolationError(f"FINGER_POSE decoded to {q}")
         return "accepted:pose"
     if msg_id == proto.HAND_INFO:
         proto.check_hw_version(proto.decode_hand_info(data))
@@ -300,7 +321,7 @@ def decode_hand_frame(msg, device_id: int = 0) -> str:
     if msg_id == proto.SERIAL:
         s = proto.decode_serial(data)
         if not isinstance(s, str) or len(s) > proto.SERIAL_DLC:
-            raise PropertyViolation(f"serial {s!r}")
+            raise PropertyViolationError(f"serial {s!r}")
         return "accepted:serial"
     if msg_id in proto.SET_TORQUE_IDS:  # the hand never sends these; decode as the simulated hand does
         proto.decode_torques(data)
@@ -361,7 +382,7 @@ def allegro_fake_rx_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
             sim.clear_received()
         pwm = sim.pwm
         if not np.all(np.abs(pwm) <= PWM_GLOBAL_MAX):
-            raise PropertyViolation(f"simulated hand applies PWM {pwm.max()} beyond {PWM_GLOBAL_MAX}")
+            raise PropertyViolationError(f"simulated hand applies PWM {pwm.max()} beyond {PWM_GLOBAL_MAX}")
         return "handled"
 
     return Target("allegro_fake_rx", _allegro_seeds(), run, _byte_mutator((b"\x00\x00\x00\x00", b"\x08")))
@@ -411,11 +432,11 @@ def xela_frames_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
             return "accepted:control"
         raw = frame.raw
         if raw.shape != shape or raw.dtype != np.float32 or not np.all(np.isfinite(raw)):
-            raise PropertyViolation(f"frame raw {raw.shape} {raw.dtype} (expected {shape} float32, finite)")
+            raise PropertyViolationError(f"frame raw {raw.shape} {raw.dtype} (expected {shape} float32, finite)")
         if frame.source != "calibrated" and (raw.min() < 0 or raw.max() > COUNT_MAX):
-            raise PropertyViolation(f"counts outside 0..{COUNT_MAX}")
+            raise PropertyViolationError(f"counts outside 0..{COUNT_MAX}")
         if not (isinstance(frame.counter, int) and frame.counter >= 0):
-            raise PropertyViolation(f"counter {frame.counter!r}")
+            raise PropertyViolationError(f"counter {frame.counter!r}")
         return "accepted"
 
     keys = ("message", "time", "integer", "data", "calibrated", "taxels", "sensors", "1", "2", "3")
@@ -605,13 +626,13 @@ def sidecar_target() -> Target:
                 info.write_bytes(data[1:])
                 obj = sidecar.read_dataset_info(root)
                 if not isinstance(obj, dict):
-                    raise PropertyViolation(f"dataset info is a {type(obj).__name__}")
+                    raise PropertyViolationError(f"dataset info is a {type(obj).__name__}")
             else:
                 episodes.write_bytes(data[1:])
                 recs = sidecar.read_episodes(root)
                 idx = [r.episode_index for r in recs]
                 if idx != sorted(set(idx)):
-                    raise PropertyViolation(f"episode indices {idx} not sorted and unique")
+                    raise PropertyViolationError(f"episode indices {idx} not sorted and unique")
                 for r in recs:
                     r.validate()
                     r.to_json()  # a record that was accepted can be written back (finite, JSON-able)

@@ -96,7 +96,7 @@ class AllegroConfig:
     # Derivative gain, PWM counts per rad/s: one value or one per joint.
     kd: float | list[float] = 15.0
     # (a, b, c) of the vendor filter x_f = a x_f + b x_prev + c x, used on positions and velocities.
-    # The vendor's (0.6, 0.198, 0.198) has a DC gain of 0.99 (a 1 % position bias); (0.6, 0.2, 0.2) has none.
+    # The vendor's (0.6, 0.198, 0.198) has a DC gain of 0.99 (a 1 percent position bias); (0.6, 0.2, 0.2) has none.
     filter_coeffs: tuple[float, float, float] = (0.6, 0.2, 0.2)
     # Per-joint PWM caps; None uses the hand profile's. May only lower them (one value or one per joint).
     pwm_caps: float | list[float] | None = None

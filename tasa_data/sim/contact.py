@@ -98,7 +98,11 @@ class ContactModel:
         normal_force = np.zeros((B, kin.n_tips))
         taxels = kin.taxels(state) if with_taxels else None
         taxel_force = np.zeros((B, kin.n_tips, kin.taxel_local.shape[0], 3)) if with_taxels else None
+        reach = kin.capsule_length + np.max(kin.tip_radius) * 2.0
         for a, b in self.pairs:
+            # Cheap reject: tip centres farther apart than any capsule contact allows.
+            if np.all(np.sum((state.tip_pos[:, a] - state.tip_pos[:, b]) ** 2, axis=-1) > reach * reach):
+                continue
             ca, cb = closest_points_segments(state.cap_a[:, a], state.cap_b[:, a], state.cap_a[:, b], state.cap_b[:, b])
             delta = cb - ca
             dist = np.linalg.norm(delta, axis=-1)

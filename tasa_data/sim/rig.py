@@ -34,6 +34,7 @@ log = logging.getLogger(__name__)
 _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
+_SIM_WATCHDOG_S = 0.25
 
 
 class SimRig:
@@ -146,10 +147,12 @@ class SimRig:
             now = time.monotonic()
             dt = min(max(now - last, 1e-4), 0.05)
             last = now
+            # Read the hand before taking the world lock: the hand's thread holds its own lock while it asks
+            # for the contact torque (which takes the world lock), so the other order would deadlock.
+            q, qdot = self._active(self.allegro.q)[None], self._active(self.allegro.qdot)[None]
             with self._lock:
                 w = self.world
-                w.q = self._active(self.allegro.q)[None]
-                w.qdot = self._active(self.allegro.qdot)[None]
+                w.q, w.qdot = q, qdot
                 w.t = now - self._t0
                 if w.objects is not None:
                     w.objects.update(w.kin.fk(w.q), dt)
@@ -246,10 +249,16 @@ class SimRig:
         return self.chain.serial()
 
     def allegro_config(self):
-        """AllegroConfig on this rig's own virtual CAN channel."""
+        """AllegroConfig on this rig's own virtual CAN channel.
+
+        The watchdog is looser than a real rig's (15 ms): the simulated hand's thread shares a possibly
+        loaded host with the world, and a late frame here is the host's fault, not a cable's.
+        """
         from tasa_data.drivers.allegro import AllegroConfig
 
-        return AllegroConfig(interface="virtual", channel=self.channel, handedness=self.profile.handedness)
+        return AllegroConfig(
+            interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S
+        )
 
     def xela_config(self):
         """XelaConfig pointing at this rig's fake XELA server (start the rig first: the port is chosen then)."""
