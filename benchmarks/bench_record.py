@@ -67,7 +67,10 @@ def main() -> int:
                 lateness.append(st.lateness_ns[: st.ticks].copy())
                 for k, a in st.ages_ns.items():
                     ages.setdefault(k, []).append(a[: st.ticks].copy())
-                lengths.append(result.frames)
+                if result.status == "saved":
+                    lengths.append(result.frames)
+                else:
+                    print(f"attempt {attempt} {result.status} after {result.frames} frames: {result.reason}")
                 return result
 
             session.record_episode = record_episode
@@ -88,7 +91,8 @@ def main() -> int:
     rel_late = rel.lateness_ns[: rel.ticks] / 1e6
     figures = [
         ("rig backend", backend, "", ""),
-        ("episodes recorded", len(lengths), "", f"{n_episodes} asked"),
+        ("episodes saved", len(lengths), "", f"{n_episodes} asked"),
+        ("faulted attempts", sum(r.status == "faulted" for r in results), "", "0"),
         ("frames per episode (min)", int(min(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
         ("frames per episode (max)", int(max(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
         ("tick lateness p50", float(np.percentile(late, 50)), "ms", ""),
@@ -109,7 +113,7 @@ def main() -> int:
         ("relative-sleep drift from the 10 Hz grid (end)", float(rel_late[-1]) if rel_late.size else 0.0, "ms", ""),
         (
             "absolute-deadline frames / relative-sleep frames (per s)",
-            (sum(lengths) / max(sum(lengths) / fps, 1e-9)) / max(rel.ticks / cmp_s, 1e-9),
+            (fps if lengths else 0.0) / max(rel.ticks / cmp_s, 1e-9),
             "ratio",
             ">= 1",
         ),

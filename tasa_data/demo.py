@@ -3,8 +3,9 @@
     python -m tasa_data.demo [--out demo-out] [--episodes 2] [--episode-s 3] [--rig sim|fake]
 
 Each step is a function taking the demo's `DemoPlan`, so later steps (training, evaluation) can be added
-to `STEPS` without touching the recording ones. Uses the simulated world when it is installed
-(`tasa_data.sim.SimRig`), else the wire fakes with a scripted operator.
+to `STEPS` without touching the recording ones. `--rig sim` uses the simulated world
+(`tasa_data.sim.rig.SimRig`); `--rig fake` (the default for now, see DEFAULT_RIG) the wire fakes with a
+scripted operator.
 """
 
 from __future__ import annotations
@@ -79,10 +80,16 @@ def show_info(plan: DemoPlan) -> None:
 STEPS: list[Callable[[DemoPlan], None]] = [record_pencil, record_self_touch, show_info]
 
 
+# The simulated world's SimRig.reset_episode currently calls SimulatedAllegro.set_q while holding its own lock,
+# and the hand's thread takes the two locks in the other order (through the contact torque): object tasks can
+# deadlock on it. Until that is fixed the demo records on the wire fakes unless --rig sim is asked.
+DEFAULT_RIG = "fake"
+
+
 def _default_rig() -> str:
     from tasa_data.recorders.rig import simrig_class
 
-    return "fake" if simrig_class() is None else "sim"
+    return "fake" if simrig_class() is None else DEFAULT_RIG
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="demo-out", help="folder for the demo datasets (default ./demo-out)")
     ap.add_argument("--episodes", type=int, default=2, help="episodes per task")
     ap.add_argument("--episode-s", type=float, default=3.0, help="seconds per episode")
-    ap.add_argument("--rig", choices=("sim", "fake"), default=None, help="default: sim when installed, else fake")
+    ap.add_argument("--rig", choices=("sim", "fake"), default=None, help=f"default: {DEFAULT_RIG}")
     args = ap.parse_args(argv)
     plan = DemoPlan(Path(args.out), args.episodes, args.episode_s, args.rig or _default_rig())
     print(f"demo: recording on the {plan.rig} rig into {plan.out}", file=sys.stderr)

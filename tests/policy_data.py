@@ -90,3 +90,24 @@ def write_dataset(
     ds.finalize()
     sidecar.write_dataset_info(root, {"hand_profile": profile.to_dict(), "rig": "sim"})
     return Path(root)
+
+
+def selftouch_checkpoint(root: Path, profile: HandProfile = DEFAULT_PROFILE, seed: int = 0) -> Path:
+    """An (untrained) tasa_selftouch checkpoint with plausible statistics, for motion tests."""
+    import torch
+
+    from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
+    from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
+
+    torch.manual_seed(seed)
+    cfg = TasaSelftouchConfig(device="cpu", push_to_hub=False)
+    cfg.set_profile(profile)
+    lo, hi = profile.joint_limits[:, 0], profile.joint_limits[:, 1]
+    stats = {
+        "observation.state": {"min": lo, "max": hi},
+        "action": {"min": lo, "max": hi},
+        "observation.tactile": {"min": np.zeros(profile.n_tactile), "max": np.full(profile.n_tactile, 300.0)},
+    }
+    policy = TasaSelftouchPolicy(cfg, dataset_stats=stats)
+    policy.save_pretrained(root)
+    return Path(root)

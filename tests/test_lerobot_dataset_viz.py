@@ -2,34 +2,18 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from test_lerobot_stock_e2e import lerobot_env
 
 from tasa_data.hand import DEFAULT_PROFILE as P
 
 BIN = Path(sys.executable).parent
 STEPS = 30
-
-
-def lerobot_env(tmp: Path) -> dict[str, str]:
-    """Environment for the stock lerobot commands: offline, headless, caches under tmp."""
-    env = dict(os.environ)
-    env.pop("DISPLAY", None)
-    env.pop("WAYLAND_DISPLAY", None)
-    env.update(
-        HF_HUB_OFFLINE="1",
-        HF_DATASETS_OFFLINE="1",
-        HF_LEROBOT_HOME=str(tmp / "lerobot-home"),
-        HF_LEROBOT_CALIBRATION=str(tmp / "lerobot-calibration"),
-        MPLBACKEND="Agg",
-        OMP_NUM_THREADS="1",
-    )
-    return env
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.tasks import get_task
-from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
+from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter, load_ground_truth
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.recorders.control import HeadlessControl
 from tasa_data.recorders.record_cli import main as record_main
@@ -33,7 +33,9 @@ def load(root):
     return LeRobotDataset(f"local/{root.name}", root=root)
 
 
-def check_recorded(root, n_episodes: int, frames: int, condition: dict, split: str, rig: str) -> None:
+def check_recorded(
+    root, n_episodes: int, frames: int, condition: dict, split: str, rig: str, task: str = "pencil"
+) -> None:
     ds = load(root)
     assert ds.fps == 10
     assert ds.num_episodes == n_episodes and ds.num_frames == n_episodes * frames
@@ -62,7 +64,7 @@ def check_recorded(root, n_episodes: int, frames: int, condition: dict, split: s
             assert int(np.sum(age > bound_ns)) <= r.sync["stale"][stream]
     state = np.stack(table["observation.state"])
     assert np.isfinite(state).all() and np.ptp(state, axis=0).max() > 0  # the operator moved the hand
-    assert ds[0]["task"] == get_task("pencil").task_string(condition)
+    assert ds[0]["task"] == get_task(task).task_string(condition)
 
 
 def test_record_headless_on_the_fake_rig_loads_with_stock_lerobot(tmp_path):
@@ -79,12 +81,13 @@ def test_record_headless_on_the_fake_rig_loads_with_stock_lerobot(tmp_path):
 
 @pytest.mark.skipif(not _has_simrig(), reason="tasa_data.sim.SimRig not in the tree yet")
 def test_record_headless_on_the_simulated_rig(tmp_path):
-    root = tmp_path / "pencil"
-    args = ["--rig", "sim", "--task", "pencil", "--condition.diameter=1.4", "--condition.angle=10"]
-    args += ["--episodes", "2", "--episode_s", "1.5", "--headless", "true", "--baseline_s", "0.2"]
-    args += ["--root", str(root), "--log_level", "WARNING"]
+    root = tmp_path / "self_touch"
+    args = ["--rig", "sim", "--task", "self_touch", "--episodes", "2", "--episode_s", "1.5"]
+    args += ["--headless", "true", "--baseline_s", "0.2", "--root", str(root), "--log_level", "WARNING"]
     assert record_main(args) == 0
-    check_recorded(root, 2, 15, PENCIL, "test", "sim")
+    check_recorded(root, 2, 15, {}, "train", "sim", task="self_touch")
+    gt = load_ground_truth(root, 0)
+    assert gt["self_force"].shape == (15, DEFAULT_PROFILE.n_tactile) and gt["contact"].shape[0] == 15
 
 
 def test_a_condition_outside_the_catalogue_is_refused_with_the_valid_values(tmp_path, capsys):
@@ -160,3 +163,12 @@ def test_faults_stop_the_episode_with_the_reason_and_keep_saved_episodes(tmp_pat
     assert session.teleop.holding is not None  # the hand holds its pose after a fault
     assert _digest(root) == before and sidecar.episodes_path(root).read_text() == before_sidecar
     assert load(root).num_episodes == 1
+
+
+def test_display_streams_to_a_rerun_file(tmp_path):
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "live.rrd"
+    args = ["--rig", "fake", "--task", "self_touch", "--episodes", "1", "--episode_s", "0.5", "--headless", "true"]
+    args += ["--baseline_s", "0.1", "--display", "true", "--display_save", str(rrd), "--root", str(tmp_path / "st")]
+    assert record_main([*args, "--log_level", "WARNING"]) == 0
+    assert rrd.exists() and rrd.stat().st_size > 0

@@ -194,3 +194,31 @@ def test_teleop_forwards_new_leader_samples_and_holds_when_stale_or_told():
         leader.ts = time.monotonic_ns() - 1_000_000_000
         assert _poll(lambda: tl.stale_polls > 0)
         assert hand.targets[-1][0] == pytest.approx(0.3)
+
+
+def test_keyboard_control_reads_single_keys_from_a_terminal_stream():
+    import os
+
+    from tasa_data.recorders.control import DISCARD, QUIT, START, STOP, KeyboardControl
+
+    r, w = os.pipe()
+    with os.fdopen(r, "rb", buffering=0) as stream:
+        messages: list[str] = []
+        kb = KeyboardControl(stream=stream, printer=messages.append).start()
+        try:
+            os.write(w, b"x ")  # unknown keys are ignored
+            assert kb.wait_start(0, 3) == START
+            os.write(w, b"s")
+            assert _poll(lambda: kb._keys.qsize() > 0)
+            assert kb.poll() == STOP
+            os.write(w, b"d")
+            assert _poll(lambda: kb._keys.qsize() > 0)
+            assert kb.poll() == DISCARD
+            os.write(w, b"n")
+            assert kb.ask_outcome(0, "success") == "failure"
+            os.write(w, b"q")
+            assert kb.wait_start(1, 3) == QUIT
+        finally:
+            kb.close()
+            os.close(w)
+        assert any("space" in m for m in messages) and kb._thread.name == "keyboard"

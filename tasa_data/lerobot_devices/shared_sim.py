@@ -9,6 +9,7 @@ seed, profile), so two devices configured alike share, and differently configure
 
 from __future__ import annotations
 
+import atexit
 import logging
 import threading
 from dataclasses import dataclass, field
@@ -44,18 +45,21 @@ class SimRigSpec:
 class _Entry:
     sim: Any
     leases: int = 0
+    roles: set[str] = field(default_factory=set)
 
 
 _lock = threading.Lock()
 _worlds: dict[tuple, _Entry] = {}
+_exit_hook_registered = False
 
 
 class SimLease:
     """A hold on a shared `SimRig`; `release()` (idempotent) drops it and stops the world after the last one."""
 
-    def __init__(self, key: tuple, sim: Any) -> None:
+    def __init__(self, key: tuple, sim: Any, role: str | None) -> None:
         self._key = key
         self.sim = sim
+        self.role = role
         self._released = False
 
     def release(self) -> None:
@@ -67,6 +71,7 @@ class SimLease:
             if entry is None:
                 return
             entry.leases -= 1
+            entry.roles.discard(self.role)
             if entry.leases > 0:
                 return
             del _worlds[self._key]
@@ -77,14 +82,23 @@ class SimLease:
         log.info("simulated rig %s stopped", self._key)
 
 
-def lease(spec: SimRigSpec, profile_name: str = "default") -> SimLease:
-    """The running `SimRig` for this spec and profile, started on first use; release the lease when done."""
+def lease(spec: SimRigSpec, profile_name: str = "default", role: str | None = None) -> SimLease:
+    """The running `SimRig` for this spec and profile, started on first use; release the lease when done.
+
+    role: "leader" or "follower": a world has one of each (one fake servo chain, one virtual hand), so a
+    second device of the same role on the same world is refused.
+    """
     from tasa_data.hand import get_profile
     from tasa_data.sim.rig import SimRig
 
     key = spec.key(profile_name)
     with _lock:
         entry = _worlds.get(key)
+        if entry is not None and role is not None and role in entry.roles:
+            raise RuntimeError(
+                f"the simulated rig {key} already has a {role} in this process: give this device another "
+                "--*.sim.seed (its own world), or disconnect the other one first"
+            )
         if entry is None:
             if _worlds:
                 log.warning(
@@ -101,14 +115,38 @@ def lease(spec: SimRigSpec, profile_name: str = "default") -> SimLease:
                 profile=get_profile(profile_name),
             )
             sim.start()
+            _register_exit_hook()
             entry = _Entry(sim)
             _worlds[key] = entry
             log.info("simulated rig %s started", key)
         entry.leases += 1
-        return SimLease(key, entry.sim)
+        if role is not None:
+            entry.roles.add(role)
+        return SimLease(key, entry.sim, role)
 
 
 def active_worlds() -> dict[tuple, int]:
     """Lease counts of the running shared worlds (for tests and diagnostics)."""
     with _lock:
         return {k: e.leases for k, e in _worlds.items()}
+
+
+def _register_exit_hook() -> None:
+    # Registered once, before any device's own exit hook (atexit runs last-in first-out): the devices
+    # disconnect first, then whatever world is left is stopped while its threads still run.
+    global _exit_hook_registered
+    if not _exit_hook_registered:
+        atexit.register(_stop_all)
+        _exit_hook_registered = True
+
+
+def _stop_all() -> None:
+    with _lock:
+        entries = list(_worlds.items())
+        _worlds.clear()
+    for key, entry in entries:
+        log.warning("simulated rig %s still running at exit (%d leases): stopping it", key, entry.leases)
+        try:
+            entry.sim.stop()
+        except Exception:
+            log.exception("stopping the simulated rig failed")

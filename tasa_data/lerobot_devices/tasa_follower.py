@@ -21,6 +21,7 @@ from lerobot.utils.decorators import check_if_already_connected, check_if_not_co
 from tasa_data.drivers.errors import DriverError
 from tasa_data.hand import HandProfile, get_profile
 from tasa_data.lerobot_devices.config_tasa_follower import TasaFollowerConfig
+from tasa_data.lerobot_devices.exit_guard import disconnect_at_exit
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +29,8 @@ JOINT_SUFFIX = ".pos"
 # The simulated hand streams from a Python thread that a loaded host can pause for tens of ms, which the real
 # hand never does; a wider watchdog keeps simulated runs going there (the real default stays 15 ms).
 SIM_WATCHDOG_S = 0.25
+# ...and can answer the start-up requests late: wait longer for them than the real hand's 1 s.
+SIM_CONNECT_TIMEOUT_S = 5.0
 
 
 def joint_keys(profile: HandProfile) -> list[str]:
@@ -53,6 +56,7 @@ class TasaFollower(Robot):
         self.hand: Any = None
         self.xela: Any = None
         self._lease: Any = None
+        self._unguard: Any = None
         self._joint_keys = joint_keys(self.profile)
         self._tactile_keys = list(self.profile.tactile_names)
         self._active = list(self.profile.active_joint_indices)
@@ -89,10 +93,11 @@ class TasaFollower(Robot):
         if c.rig == "sim":
             from tasa_data.lerobot_devices.shared_sim import lease
 
-            self._lease = lease(c.sim, c.profile)
+            self._lease = lease(c.sim, c.profile, role="follower")
             self.xela = XelaStream(self._lease.sim.xela_config(), profile=self.profile)
             hand_cfg = self._lease.sim.allegro_config()
             hand_cfg.watchdog_s = max(hand_cfg.watchdog_s, SIM_WATCHDOG_S)
+            hand_cfg.connect_timeout_s = max(hand_cfg.connect_timeout_s, SIM_CONNECT_TIMEOUT_S)
             self.hand = AllegroHand(hand_cfg, profile=self.profile)
         else:
             self.xela = XelaStream(c.xela, profile=self.profile)
@@ -103,6 +108,8 @@ class TasaFollower(Robot):
         """Connect XELA, capture the baseline (fingers free), then start the hand's PD loop."""
         try:
             self._build()
+            # After _build: atexit runs last-in first-out, so this device disconnects before its world stops.
+            self._unguard = disconnect_at_exit(self)
             self.xela.connect()
             if self.config.capture_baseline:
                 self._capture_baseline()
@@ -191,8 +198,10 @@ class TasaFollower(Robot):
         log.info("%s disconnected", self)
 
     def _shutdown(self) -> None:
-        hand, xela, lease = self.hand, self.xela, self._lease
-        self.hand = self.xela = self._lease = None
+        hand, xela, lease, unguard = self.hand, self.xela, self._lease, self._unguard
+        self.hand = self.xela = self._lease = self._unguard = None
+        if unguard is not None:
+            unguard()
         try:
             if hand is not None:
                 hand.disconnect()  # torque off first, whatever else fails

@@ -13,6 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from lerobot.utils.decorators import check_if_already_connected, check_if_not_co
 from tasa_data.drivers.errors import DriverError
 from tasa_data.hand import HandProfile, get_profile
 from tasa_data.lerobot_devices.config_tasa_leader import TasaLeaderConfig
+from tasa_data.lerobot_devices.exit_guard import disconnect_at_exit
 from tasa_data.lerobot_devices.tasa_follower import joint_keys
 
 log = logging.getLogger(__name__)
@@ -83,6 +85,7 @@ class TasaLeader(Teleoperator):
         self.profile = get_profile(config.profile)
         self.leader: Any = None
         self._lease: Any = None
+        self._unguard: Any = None
         self._joint_keys = joint_keys(self.profile)
         # Overridable for scripted use; the default is the terminal (lerobot-calibrate is interactive).
         self.ask: Callable[[str], str] = input
@@ -126,24 +129,26 @@ class TasaLeader(Teleoperator):
         if c.rig == "sim":
             from tasa_data.lerobot_devices.shared_sim import lease
 
-            self._lease = lease(c.sim, c.profile)
+            self._lease = lease(c.sim, c.profile, role="leader")
             sim = self._lease.sim
             cfg = sim.leader_config()  # carries the simulated leader's own calibration file
-            if c.leader.calibration_path:
+            if c.leader.calibration_path and Path(c.leader.calibration_path).is_file():
                 cfg.calibration_path = c.leader.calibration_path  # e.g. one saved by lerobot-calibrate on rig=sim
             self.leader = DynamixelLeader(cfg, serial=sim.leader_serial(), profile=self.profile)
         else:
-            self.leader = DynamixelLeader(c.leader, profile=self.profile)
-            if self.leader.calibration is None and self.calibration_path.is_file():
-                from tasa_data.drivers.leader_calibration import LeaderCalibration
-
-                self.leader.set_calibration(LeaderCalibration.load(self.calibration_path, self.profile))
+            # The driver loads its calibration file; one that does not exist yet is where calibrate() will save.
+            cfg = replace(
+                c.leader, calibration_path=str(self.calibration_path) if self.calibration_path.is_file() else None
+            )
+            self.leader = DynamixelLeader(cfg, profile=self.profile)
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
         """Open the leader and start its reader; calibrate first if there is no calibration and `calibrate`."""
         try:
             self._build()
+            # After _build: atexit runs last-in first-out, so this device disconnects before its world stops.
+            self._unguard = disconnect_at_exit(self)
             self.leader.connect()
             self._wait_sample()
             if not self.is_calibrated:
@@ -254,8 +259,10 @@ class TasaLeader(Teleoperator):
         log.info("%s disconnected", self)
 
     def _shutdown(self) -> None:
-        leader, lease = self.leader, self._lease
-        self.leader = self._lease = None
+        leader, lease, unguard = self.leader, self._lease, self._unguard
+        self.leader = self._lease = self._unguard = None
+        if unguard is not None:
+            unguard()
         try:
             if leader is not None:
                 leader.disconnect()

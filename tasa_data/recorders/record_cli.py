@@ -151,14 +151,17 @@ def record(cfg: RecordConfig) -> int:
     control = None
     try:
         async_writer.start()
+        # The display (rerun) is opened before the devices connect: its import holds the GIL for a while.
+        if cfg.display:
+            display = _open_display(profile, cfg)
         rig = Rig(devices, profile=profile, task=task.name, condition=condition, seed=cfg.seed)
         try:
             rig.connect()
         except (RigError, Exception) as e:
+            if display is not None:
+                display.close()
             raise CliError(f"rig did not start: {e}") from None
         try:
-            if cfg.display:
-                display = _open_display(profile, cfg)
             control = HeadlessControl(pause_s=cfg.pause_s) if cfg.headless else KeyboardControl().start()
             session = RecordingSession(rig, async_writer, task, condition, settings, control, display)
             results = session.run()

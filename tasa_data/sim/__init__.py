@@ -1,1 +1,28 @@
-"""The simulated rig: index-thumb kinematics, contact to taxels, a simulated operator, object tasks."""
+"""The simulated rig: index-thumb kinematics, contact to taxels, a simulated operator, object tasks.
+
+Entry points: `tasa_data.sim.generate.generate_episode` / `write_dataset` (batch, no wire),
+`tasa_data.sim.world.World` + `rollout` (policies in the world), `tasa_data.sim.rig.SimRig` (the world
+behind the three wire-level fakes). Modules are imported lazily so `import tasa_data.sim` stays cheap.
+"""
+
+__all__ = ["SimRig", "World", "generate_episode", "get_preset", "rollout", "write_dataset"]
+
+
+def __getattr__(name: str):
+    if name == "SimRig":
+        from tasa_data.sim.rig import SimRig
+
+        return SimRig
+    if name in ("World", "rollout"):
+        from tasa_data.sim import world
+
+        return getattr(world, name)
+    if name in ("generate_episode", "write_dataset"):
+        from tasa_data.sim import generate
+
+        return getattr(generate, name)
+    if name == "get_preset":
+        from tasa_data.sim.presets import get_preset
+
+        return get_preset
+    raise AttributeError(f"module 'tasa_data.sim' has no attribute {name!r}")

@@ -54,6 +54,7 @@ class ContactResult:
     in_contact: np.ndarray  # (B, tips) bool: the tip touches another tip (or the palm)
     normal_force: np.ndarray  # (B, tips) summed normal load on each tip (N)
     taxel_force: np.ndarray | None  # (B, tips, taxels, 3) load per taxel in sensor axes (x, y, z) (N)
+    constraints: list[tuple[np.ndarray, np.ndarray]]  # per contact: (penetrating (B,), d(separation)/dq (B, n))
 
 
 class ContactModel:
@@ -98,6 +99,7 @@ class ContactModel:
         normal_force = np.zeros((B, kin.n_tips))
         taxels = kin.taxels(state) if with_taxels else None
         taxel_force = np.zeros((B, kin.n_tips, kin.taxel_local.shape[0], 3)) if with_taxels else None
+        constraints: list[tuple[np.ndarray, np.ndarray]] = []
         reach = kin.capsule_length + np.max(kin.tip_radius) * 2.0
         for a, b in self.pairs:
             # Cheap reject: tip centres farther apart than any capsule contact allows.
@@ -112,7 +114,8 @@ class ContactModel:
                 continue
             n = delta / np.maximum(dist, 1e-9)[:, None]
             point = ca + (kin.tip_radius[a] - 0.5 * np.clip(pen, 0.0, None))[:, None] * n
-            force_a, tau_ab, k_ab, fn = self._pair_force(state, qdot, a, b, point, n, pen, hit, p.k_hertz)
+            force_a, tau_ab, k_ab, fn, grad = self._pair_force(state, qdot, a, b, point, n, pen, hit, p.k_hertz)
+            constraints.append((hit, grad))
             tau += tau_ab
             kdiag += k_ab
             in_contact[:, a] |= hit
@@ -123,8 +126,8 @@ class ContactModel:
                 taxel_force[:, a] += self.taxel_load(taxels, a, point, force_a, n)
                 taxel_force[:, b] += self.taxel_load(taxels, b, point, -force_a, -n)
         if p.palm_contact:
-            self._palm(state, qdot, tau, kdiag, in_contact, normal_force, taxels, taxel_force)
-        return ContactResult(tau, kdiag, in_contact, normal_force, taxel_force)
+            self._palm(state, qdot, tau, kdiag, in_contact, normal_force, taxels, taxel_force, constraints)
+        return ContactResult(tau, kdiag, in_contact, normal_force, taxel_force, constraints)
 
     def _pair_force(
         self,
@@ -137,8 +140,9 @@ class ContactModel:
         pen: np.ndarray,
         hit: np.ndarray,
         k: float,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Force on tip a (B, 3), joint torque, stiffness diagonal and normal load; b None is the fixed palm."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Force on tip a (B, 3), joint torque, stiffness diagonal, normal load and d(separation)/dq;
+        b None is the fixed palm."""
         p = self.preset
         Ja = self.kin.point_jacobian(state, a, point)
         Jrel = -Ja if b is None else self.kin.point_jacobian(state, b, point) - Ja
@@ -154,9 +158,9 @@ class ContactModel:
         tau = -np.einsum("bij,bi->bj", Jrel, force_a)
         grad = np.einsum("bi,bij->bj", n, Jrel)  # d(separation)/dq
         kdiag = (1.5 * k * np.sqrt(pen_pos))[:, None] * grad**2
-        return force_a, tau, kdiag, fn
+        return force_a, tau, kdiag, fn, grad
 
-    def _palm(self, state, qdot, tau, kdiag, in_contact, normal_force, taxels, taxel_force) -> None:
+    def _palm(self, state, qdot, tau, kdiag, in_contact, normal_force, taxels, taxel_force, constraints) -> None:
         kin = self.kin
         lo, hi = PALM_CENTER - PALM_HALF_EXTENTS, PALM_CENTER + PALM_HALF_EXTENTS
         for a in range(kin.n_tips):
@@ -169,7 +173,10 @@ class ContactModel:
             if not np.any(hit):
                 continue
             n = delta / np.maximum(dist, 1e-9)[:, None]
-            force_a, tau_p, k_p, fn = self._pair_force(state, qdot, a, None, closest, n, pen, hit, self.preset.k_palm)
+            force_a, tau_p, k_p, fn, grad = self._pair_force(
+                state, qdot, a, None, closest, n, pen, hit, self.preset.k_palm
+            )
+            constraints.append((hit, grad))
             tau += tau_p
             kdiag += k_p
             in_contact[:, a] |= hit

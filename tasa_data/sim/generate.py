@@ -36,7 +36,7 @@ class EpisodeRecorder:
     def __init__(self, world: World, fps: float):
         self.world = world
         self.fps = fps
-        self.period_ns = int(round(1e9 / fps))
+        self.period_ns = round(1e9 / fps)
         prof = world.profile
         zeros = np.zeros((world.batch, *prof.tactile_shape))
         # The XELA driver's baseline: an average of raw samples with the fingers free.
@@ -72,9 +72,8 @@ class EpisodeRecorder:
 
     def finish(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Frames and ground truth, each key (B, T, ...); ground truth also holds `baseline` (B, n_tactile)."""
-        frame_keys = ("observation.state", "observation.tactile", "action") + tuple(
-            timing_key(s) for s in ("tick", *_SAMPLE_AGE_MAX_NS)
-        )
+        timing = tuple(timing_key(s) for s in ("tick", *_SAMPLE_AGE_MAX_NS))
+        frame_keys = ("observation.state", "observation.tactile", "action", *timing)
         stacked = {k: np.stack(v, axis=1) for k, v in self._rows.items()}
         frames = {k: stacked[k] for k in frame_keys}
         gt = {k: v for k, v in stacked.items() if k not in frames}
@@ -101,8 +100,8 @@ def _self_touch_driver(world: World, duration_s: float) -> CommandFn:
 def simulate(world: World, command: CommandFn, steps: int, fps: float) -> EpisodeRecorder:
     """Run `steps` dataset ticks of the world with targets from `command(world, t)` updated at command_hz."""
     p = world.preset
-    per_tick = max(1, int(round(1.0 / (fps * p.dt_s))))
-    per_cmd = max(1, int(round(1.0 / (p.command_hz * p.dt_s))))
+    per_tick = max(1, round(1.0 / (fps * p.dt_s)))
+    per_cmd = max(1, round(1.0 / (p.command_hz * p.dt_s)))
     rec = EpisodeRecorder(world, fps)
     n = 0
     for _ in range(steps):

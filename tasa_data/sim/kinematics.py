@@ -71,12 +71,18 @@ _FINGER_AXES = ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0), (0.0, 1.0, 0.
 # Index from method.md; middle and ring mirror the public right-hand model (assumed for the 4-finger profile).
 LEFT_HAND_CHAINS: dict[str, FingerChain] = {
     "index": FingerChain(
-        (0.0, -0.0435, -0.001542), _axis_angle((1, 0, 0), np.deg2rad(5.0)), _FINGER_JOINTS, _FINGER_AXES,
+        (0.0, -0.0435, -0.001542),
+        _axis_angle((1, 0, 0), np.deg2rad(5.0)),
+        _FINGER_JOINTS,
+        _FINGER_AXES,
         (0.0, 0.0, 0.0267),
     ),
     "middle": FingerChain((0.0, 0.0, 0.0007), np.eye(3), _FINGER_JOINTS, _FINGER_AXES, (0.0, 0.0, 0.0267)),
     "ring": FingerChain(
-        (0.0, 0.0435, -0.001542), _axis_angle((1, 0, 0), np.deg2rad(-5.0)), _FINGER_JOINTS, _FINGER_AXES,
+        (0.0, 0.0435, -0.001542),
+        _axis_angle((1, 0, 0), np.deg2rad(-5.0)),
+        _FINGER_JOINTS,
+        _FINGER_AXES,
         (0.0, 0.0, 0.0267),
     ),
     "thumb": FingerChain(
@@ -146,7 +152,8 @@ class HandKinematics:
     def __init__(self, profile: HandProfile = DEFAULT_PROFILE, preset: SimPreset = DEFAULT_PRESET):
         if profile.handedness != "left":
             raise ValueError(
-                f"the simulator models the left Allegro hand (the TaSA rig); profile handedness is {profile.handedness!r}"
+                "the simulator models the left Allegro hand (the TaSA rig); "
+                f"profile handedness is {profile.handedness!r}"
             )
         self.profile = profile
         self.preset = preset
@@ -189,7 +196,11 @@ class HandKinematics:
                 p = p + R @ self._offsets[f][j]
                 joint_pos[:, col] = p
                 joint_axis[:, col] = R @ self._axes_local[f][j]
-                Rj = eye + sin[:, col, None, None] * self._skews[f][j] + (1.0 - cos[:, col, None, None]) * self._skews2[f][j]
+                Rj = (
+                    eye
+                    + sin[:, col, None, None] * self._skews[f][j]
+                    + (1.0 - cos[:, col, None, None]) * self._skews2[f][j]
+                )
                 R = R @ Rj
             tip_rot[:, f] = R
             tip_pos[:, f] = p + R @ self._tip_offsets[f]

@@ -1,6 +1,6 @@
 """Learnability check of simulated self-touch data: can [q, q_cmd] predict the tactile signal, and how well at best?
 
-A small numpy regressor (ridge regression on random Fourier features of [q, q_cmd]) is fitted on some
+A small numpy regressor (k-nearest neighbours on [q, q_cmd]) is fitted on some
 episodes and scored on held-out ones by Pearson r of each tip's summed normal-force trace (sum of z over
 the tip's taxels). The ceiling is the same r for the simulator's noiseless self-touch signal: no model of
 [q, q_cmd] can beat the truth by more than chance. Used by the sim tests and benchmark.
@@ -30,32 +30,35 @@ def tip_force_traces(tactile: np.ndarray, profile: HandProfile = DEFAULT_PROFILE
     return x[..., 2].sum(axis=-1)
 
 
-class RandomFeatureRidge:
-    """Ridge regression on random Fourier features: a fast, deterministic non-linear regressor in numpy."""
+class KNNRegressor:
+    """k-nearest-neighbour regression on [q, w (q_cmd - q)], scaled by the spread of q: fast and deterministic.
 
-    def __init__(self, n_features: int = 600, length_scale: float = 0.35, ridge: float = 1e-2, seed: int = 0):
-        self.n_features = n_features
-        self.length_scale = length_scale
-        self.ridge = ridge
-        self.seed = seed
+    [q, q_cmd - q] is a linear re-coding of [q, q_cmd]; weighting the command error makes neighbours agree on
+    how hard the fingers push (the PD lag carries the contact load), not only on where they are.
+    """
 
-    def _features(self, x: np.ndarray) -> np.ndarray:
-        z = (x - self.mu) / self.sd
-        return np.sqrt(2.0 / self.n_features) * np.cos(z @ self.W + self.b)
+    def __init__(self, k: int = 5, command_weight: float = 3.0, chunk: int = 2048):
+        self.k, self.command_weight, self.chunk = k, command_weight, chunk
 
-    def fit(self, x: np.ndarray, y: np.ndarray) -> RandomFeatureRidge:
-        rng = np.random.default_rng(self.seed)
-        self.mu, self.sd = x.mean(0), x.std(0) + 1e-9
-        self.W = rng.standard_normal((x.shape[1], self.n_features)) / self.length_scale
-        self.b = rng.uniform(0, 2 * np.pi, self.n_features)
-        phi = self._features(x)
-        self.y_mu = y.mean(0)
-        A = phi.T @ phi + self.ridge * len(x) * np.eye(self.n_features) / self.n_features
-        self.coef = np.linalg.solve(A, phi.T @ (y - self.y_mu))
+    def _features(self, q: np.ndarray, q_cmd: np.ndarray) -> np.ndarray:
+        return np.hstack([q, self.command_weight * (q_cmd - q)]) / np.concatenate([self.sd, self.sd])
+
+    def fit(self, q: np.ndarray, q_cmd: np.ndarray, y: np.ndarray) -> KNNRegressor:
+        self.sd = q.std(axis=0) + 1e-9
+        self.x = self._features(q, q_cmd)
+        self.x2 = np.sum(self.x**2, axis=1)
+        self.y = np.asarray(y, dtype=np.float64)
         return self
 
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        return self._features(x) @ self.coef + self.y_mu
+    def predict(self, q: np.ndarray, q_cmd: np.ndarray) -> np.ndarray:
+        x = self._features(q, q_cmd)
+        out = np.empty((len(x), self.y.shape[1]))
+        for i in range(0, len(x), self.chunk):
+            xc = x[i : i + self.chunk]
+            d = np.sum(xc**2, axis=1)[:, None] - 2.0 * xc @ self.x.T + self.x2[None]
+            nn = np.argpartition(d, self.k, axis=1)[:, : self.k]
+            out[i : i + self.chunk] = self.y[nn].mean(axis=1)
+        return out
 
 
 def learnability(
@@ -74,13 +77,13 @@ def learnability(
     def stack(eps, key, src):
         return np.concatenate([e[src][key] for e in eps])
 
-    x_tr = np.hstack([stack(train, "observation.state", 0), stack(train, "action", 0)])
-    x_te = np.hstack([stack(test, "observation.state", 0), stack(test, "action", 0)])
+    q_tr, c_tr = stack(train, "observation.state", 0), stack(train, "action", 0)
+    q_te, c_te = stack(test, "observation.state", 0), stack(test, "action", 0)
     y_tr = tip_force_traces(stack(train, "observation.tactile", 0), profile)
     y_te = tip_force_traces(stack(test, "observation.tactile", 0), profile)
     truth = tip_force_traces(stack(test, "self_force", 1), profile)
-    model = RandomFeatureRidge(**regressor_kwargs).fit(x_tr, y_tr)
-    pred = model.predict(x_te)
+    model = KNNRegressor(**regressor_kwargs).fit(q_tr, c_tr, y_tr)
+    pred = model.predict(q_te, c_te)
     out: dict[str, float] = {}
     shuffled = np.random.default_rng(1).permutation(len(y_te))
     chance = []

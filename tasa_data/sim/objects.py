@@ -38,6 +38,7 @@ _CLIP_OFFSET_M = {"front": (0.006, 0.002), "middle": (0.0, 0.0), "back": (-0.006
 # the clip's front position (pushed only partway); the simulator puts that difficulty in the operator's aim.
 _POSITION_DIFFICULTY = {"left": 1.6, "right": 1.1, "front": 1.8, "middle": 1.0, "back": 1.0}
 _APPROACH_GAP_M = 0.006
+_SLOT_CHAMFER_SCALE = 2.0  # a vending-machine coin slot has a wider lead-in than a pencil's opening
 # The pencil's 0 deg axis is turned this much from the grasp's link axis, centring +-20 deg in the reach.
 _ANGLE_CENTRE_RAD = float(np.deg2rad(8.0))  # nominal gap between the leading point and the entrance at the grasp pose
 
@@ -61,18 +62,21 @@ def trial_parameters(task: str, condition: dict, preset: SimPreset) -> dict[str,
         return dict(
             thickness=d, protrusion=0.014, c_s=clearance, c_n=clearance, pitch_tol=np.deg2rad(8.0), roll_tol=inf,
             depth_req=0.004, f0=0.05, k_in=0.0, f_break=preset.lead_break_n * (d / MM) ** 3,
-            angle=np.deg2rad(float(cond["angle"])), off_s=0.0, off_a=0.0, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) / (d / MM),
-            aim=1.0,
+            angle=np.deg2rad(float(cond["angle"])), off_s=0.0, off_a=0.0,
+            grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) / (d / MM),
+            aim=1.0, chamfer=preset.chamfer_m,
         )  # fmt: skip
     if task == "coin":
         dia, thick = (v * MM for v in spec.extra["coins_mm"][cond["coin"]])
         slot_len, slot_w = (v * MM for v in spec.extra["slot_mm"])
+        slot_chamfer = _SLOT_CHAMFER_SCALE * preset.chamfer_m
         return dict(
             thickness=thick, protrusion=0.7 * dia, c_s=(slot_len - dia) / 2.0, c_n=(slot_w - thick) / 2.0,
-            pitch_tol=np.deg2rad(15.0), roll_tol=float(np.arcsin(min(1.0, (slot_w - thick + 2 * preset.chamfer_m) / (dia / 2)))),
+            pitch_tol=np.deg2rad(15.0),
+            roll_tol=float(np.arcsin(min(1.0, (slot_w - thick + 2 * slot_chamfer) / (dia / 2)))),
             depth_req=0.6 * dia, f0=0.1, k_in=0.0, f_break=inf, angle=0.0,
             off_s=_SLOT_OFFSET_M[cond["slot"]], off_a=0.0, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) * 0.5,
-            aim=_POSITION_DIFFICULTY[cond["slot"]],
+            aim=_POSITION_DIFFICULTY[cond["slot"]], chamfer=slot_chamfer,
         )  # fmt: skip
     if task == "clip":
         length = spec.extra["clip_length_mm"][cond["size"]] * MM
@@ -81,7 +85,7 @@ def trial_parameters(task: str, condition: dict, preset: SimPreset) -> dict[str,
             thickness=0.002, protrusion=0.45 * length, c_s=0.02, c_n=0.0009, pitch_tol=np.deg2rad(12.0),
             roll_tol=np.deg2rad(10.0), depth_req=0.3 * length, f0=0.2, k_in=25.0 if length < 0.04 else 18.0,
             f_break=inf, angle=0.0, off_s=off_s, off_a=off_a, grasp_sigma=np.deg2rad(preset.grasp_ang_sigma_deg) * 0.5,
-            aim=_POSITION_DIFFICULTY[cond["position"]],
+            aim=_POSITION_DIFFICULTY[cond["position"]], chamfer=preset.chamfer_m,
         )  # fmt: skip
     raise ValueError(f"task {task!r} has no object in the simulator (object tasks: pencil, coin, clip)")
 
@@ -208,7 +212,7 @@ class ObjectTask:
         roll = np.arcsin(np.clip(np.abs(_dot(fr["u"], self.s)), 0.0, 1.0))
         angles_ok = (pitch <= par["pitch_tol"]) & (roll <= par["roll_tol"])
         aligned = (e_s <= par["c_s"]) & (e_n <= par["c_n"]) & angles_ok
-        ch = p.chamfer_m
+        ch = par["chamfer"]
         near = (e_s <= par["c_s"] + ch) & (e_n <= par["c_n"] + ch) & angles_ok
         arriving = self.present & ~self.entered & ~self.blocked & (depth >= 0.0) & (self.prev_depth < 0.0)
         excess = np.maximum(e_s - par["c_s"], e_n - par["c_n"]).clip(0.0, None)
@@ -247,6 +251,14 @@ class ObjectTask:
         FI = fn[:, None] * u + shear
         FT = -fn[:, None] * u + shear
         return fr, pen, (pI, FI), (pT, FT), fn
+
+    def grip_constraint(self, st: KinState) -> tuple[np.ndarray, np.ndarray]:
+        """(gripping (B,), d(grip gap)/dq (B, n)): the object's contact as a constraint direction."""
+        fr = self.frame(st)
+        pen, _ = self.grip(fr)
+        JI = self.kin.point_jacobian(st, self.i_idx, fr["cI"])
+        JT = self.kin.point_jacobian(st, self.i_thb, fr["cT"])
+        return pen > 0.0, np.einsum("bi,bij->bj", fr["u"], JI - JT)
 
     def joint_load(self, st: KinState) -> tuple[np.ndarray, np.ndarray]:
         """Joint torque (B, n) of the object on the pads, and the grip's stiffness diagonal."""

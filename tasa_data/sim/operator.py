@@ -109,7 +109,7 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
 
 def render_keyframes(times: list[float], poses: list[np.ndarray], rate_hz: float, duration_s: float) -> np.ndarray:
     """Sample a minimum-jerk blend through key poses at rate_hz for duration_s: (K, n_joints)."""
-    t = np.arange(int(round(duration_s * rate_hz))) / rate_hz
+    t = np.arange(round(duration_s * rate_hz)) / rate_hz
     times_arr = np.asarray(times)
     poses_arr = np.asarray(poses)
     idx = np.clip(np.searchsorted(times_arr, t, side="right") - 1, 0, len(times_arr) - 1)
@@ -179,7 +179,7 @@ class Operator:
 
     def _offset(self, q: np.ndarray, pair: tuple[int, int], delta_sep: float) -> np.ndarray:
         """q moved along the separation gradient by delta_sep metres (negative presses into the other tip)."""
-        sep, g = separation(self.kin, q[None], *pair)
+        _sep, g = separation(self.kin, q[None], *pair)
         step = g[0] * delta_sep / max(float(g[0] @ g[0]), 1e-9)
         return self.profile.clip_to_limits(q + step)
 

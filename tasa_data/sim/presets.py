@@ -37,6 +37,14 @@ class SimPreset:
     palm_contact: bool = False  # also push tips out of the palm box (force only on joints, not on taxels)
     k_palm: float = 3.0e4  # Hertz constant of the tip-palm contact when enabled
 
+    # ----- simulated rig (the world behind the fakes) -----
+    # The fake hand holds the contact torque for a whole period, so the rig adds contact as a constraint
+    # (motor push into a contact cancelled, approach damped) with the clipped penalty torque on top.
+    rig_constraint_damping_nms_per_rad: float = 0.03  # below the fake's inertia / period (2e-4 / 3e-3)
+    rig_joint_damping_nms_per_rad: float = 0.02  # the simulated hand's joint damping (its default 0.01 lets a
+    # finger that slips off a hard press snap through at >20 rad/s; geared Allegro joints are more damped)
+    rig_torque_limit_nm: float = 0.05  # the penalty torque passed to the fake hand is clipped to this per joint
+
     # ----- taxel placement on the tip (the profile's 2-D layout mapped onto the sphere + cylinder) -----
     taxel_pitch_m: float = 0.0055  # arc distance between neighbouring taxels on the curved tip
     taxel_patch_center_deg: float = 55.0  # polar angle (from the tip axis toward the pad) of the layout centre

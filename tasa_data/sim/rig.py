@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tasa_data.datasets.tasks import get_task
-from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.hand import DEFAULT_PROFILE, PWM_GLOBAL_MAX, HandProfile
 from tasa_data.sim.operator import Operator
 from tasa_data.sim.presets import SimPreset, get_preset
 from tasa_data.sim.world import World
@@ -107,7 +107,10 @@ class SimRig:
         self.allegro = SimulatedAllegro(
             self.channel, interface="virtual", handedness=prof.handedness, profile=prof,
             initial_q=prof.expand_targets(self.world.q[0]), seed=self.seed,
+            damping=self.preset.rig_joint_damping_nms_per_rad,
         )  # fmt: skip
+        self._nm_per_pwm = self.allegro.max_torque_nm / PWM_GLOBAL_MAX
+        self._tau_motor = np.zeros(prof.n_joints)  # cached by sim-world: the hand's lock is held in the callback
         self.allegro.set_external_torque(self._external_torque)
         self.xela = FakeXelaServer(
             layout="per_tip", rate_hz=self.preset.tactile_hz, source=self._xela_source, profile=prof, seed=self.seed
@@ -129,10 +132,40 @@ class SimRig:
         return np.asarray(v16, dtype=np.float64)[list(self.profile.active_joint_indices)]
 
     def _external_torque(self, q16: np.ndarray, qdot16: np.ndarray) -> np.ndarray:
+        """Contact torque for the simulated hand's integrator, which holds it constant for a whole period.
+
+        A stiff penalty force held for 3 ms (or longer on a loaded host) pumps energy into the joints, so
+        the rig treats contact as a constraint: the part of the motor torque that pushes into a contact is
+        cancelled, approach velocity along the contact is damped, and the (clipped) penalty torque rides on
+        top so q_cmd - q still carries the contact load.
+        """
+        q, qd = self._active(q16)[None], self._active(qdot16)[None]
+        # The PWM being integrated right now: read from the calling thread (it holds the hand's lock, so the
+        # public `pwm` property would deadlock); falls back to sim-world's cached copy.
+        pwm = getattr(self.allegro, "_pwm", None)
+        tau_m = self._tau_motor if pwm is None else self._active(pwm) * self._nm_per_pwm
         with self._lock:
-            tau, _ = self.world.contact_torque(self._active(q16)[None], self._active(qdot16)[None])
+            w = self.world
+            st = w.kin.fk(q)
+            c = w.contact.evaluate(st, qd, with_taxels=False)
+            tau, cons = c.tau.copy(), list(c.constraints)
+            if w.objects is not None:
+                t_o, _ = w.objects.joint_load(st)
+                tau += t_o
+                cons.append(w.objects.grip_constraint(st))
+        lim = self.preset.rig_torque_limit_nm
+        tau = np.clip(tau[0], -lim, lim)
+        for hit, grad in cons:
+            if not hit[0]:
+                continue
+            g = grad[0]
+            gg = max(float(g @ g), 1e-12)
+            push = float(g @ (tau_m + tau))  # > 0 opens the contact
+            closing = float(g @ qd[0])
+            lam = max(0.0, -push) - self.preset.rig_constraint_damping_nms_per_rad * min(0.0, closing)
+            tau = tau + lam * g / gg
         out = np.zeros(len(q16))
-        out[list(self.profile.active_joint_indices)] = tau[0]
+        out[list(self.profile.active_joint_indices)] = tau
         return out
 
     def _xela_source(self, t: float) -> np.ndarray:
@@ -150,6 +183,7 @@ class SimRig:
             # Read the hand before taking the world lock: the hand's thread holds its own lock while it asks
             # for the contact torque (which takes the world lock), so the other order would deadlock.
             q, qdot = self._active(self.allegro.q)[None], self._active(self.allegro.qdot)[None]
+            self._tau_motor = self._active(self.allegro.pwm) * self._nm_per_pwm
             with self._lock:
                 w = self.world
                 w.q, w.qdot = q, qdot
@@ -278,8 +312,10 @@ class SimRig:
         self.seed = self.seed + 1 if seed is None else int(seed)
         with self._lock, self._plan_lock:
             self._build_world(self.seed)
-            if self.world.objects is not None:
-                self.allegro.set_q(self.profile.expand_targets(self.world.q[0]))
+            q0 = self.world.q[0].copy()
+        if self.world.objects is not None:
+            # Outside the world lock: the hand's thread holds its own lock while it asks for contact torque.
+            self.allegro.set_q(self.profile.expand_targets(q0))
 
     def set_operator_enabled(self, enabled: bool) -> None:
         """Off: the leader holds still where it is (policy rollouts command the hand directly)."""

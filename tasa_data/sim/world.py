@@ -22,7 +22,6 @@ from tasa_data.sim.kinematics import HandKinematics
 from tasa_data.sim.presets import SimPreset, get_preset
 from tasa_data.sim.sensor import TactileSensor
 
-
 STREAMS = ("sensor", "operator", "object", "timing")
 
 
@@ -131,7 +130,7 @@ class World:
 
     def run(self, q_cmd: np.ndarray, duration_s: float) -> None:
         """Hold target q_cmd for duration_s (whole steps)."""
-        for _ in range(max(1, int(round(duration_s / self.preset.dt_s)))):
+        for _ in range(max(1, round(duration_s / self.preset.dt_s))):
             self.step(q_cmd)
 
     def observe(self, sensor_dt: float = 0.0) -> Observation:
@@ -180,7 +179,7 @@ def rollout(world: World, policy_fn: PolicyFn, steps: int, fps: float = 10.0, re
     if reset:
         world.reset()
     rec = EpisodeRecorder(world, fps)
-    per_tick = max(1, int(round(1.0 / (fps * world.preset.dt_s))))
+    per_tick = max(1, round(1.0 / (fps * world.preset.dt_s)))
     for _ in range(steps):
         obs = rec.tick()  # records the target in force at the tick (the previous policy output)
         q_cmd = np.asarray(policy_fn(obs.q[0], rec.last_tactile[0]), dtype=np.float64)
@@ -189,4 +188,6 @@ def rollout(world: World, policy_fn: PolicyFn, steps: int, fps: float = 10.0, re
             world.step(q_cmd)
     frames, gt = rec.finish()
     succ = world.success()
-    return Rollout({k: v[0] for k, v in frames.items()}, {k: v[0] for k, v in gt.items()}, None if succ is None else bool(succ[0]))
+    return Rollout(
+        {k: v[0] for k, v in frames.items()}, {k: v[0] for k, v in gt.items()}, None if succ is None else bool(succ[0])
+    )

@@ -1,0 +1,526 @@
+"""The tasa-train loops: the self-touch FCN on the fused step, the motion LSTM on whole episodes.
+
+Both read the dataset once (`load_episodes`), normalise it once with the training split's min/max, keep it
+as tensors on the training device, shuffle by index with a seeded generator (no DataLoader), validate on
+the test split, checkpoint in lerobot's pretrained format, resume, and write metrics.json and a curve.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tasa_data.datasets.loading import EpisodeArrays, load_episodes
+from tasa_data.policies import checkpoints
+from tasa_data.policies.scaling import minmax_stats
+
+log = logging.getLogger(__name__)
+
+STATE, TACTILE, ACTION = "observation.state", "observation.tactile", "action"
+
+
+class TrainingError(ValueError):
+    """A training run cannot start or continue; the message says what to change."""
+
+
+@dataclass
+class RunOptions:
+    """What every tasa-train run shares (the CLI fills it)."""
+
+    dataset_root: Path
+    output_dir: Path
+    epochs: int
+    batch_size: int
+    lr: float
+    seed: int = 0
+    device: str = "auto"
+    compile: bool = False
+    eval_every: int = 0  # epochs; 0 = only at the end
+    save_every: int = 0  # epochs; 0 = only at the end
+    resume: bool = False
+    progress: bool = True
+    threads: int = 0
+    steps_per_call: int = 25
+    train_split: str | None = "train"
+    val_split: str | None = "test"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainingError(f"--device={name} but no CUDA GPU is visible: use --device=cpu or --device=auto")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise TrainingError(f"--device={name!r}: expected cpu, cuda, cuda:N or auto")
+    return torch.device(name)
+
+
+def prepare_output(opts: RunOptions) -> Path | None:
+    """The checkpoint to resume from (None for a fresh run); refuses to overwrite a previous run."""
+    out = opts.output_dir
+    if opts.resume:
+        ckpt = checkpoints.last_checkpoint(out)
+        if ckpt is None:
+            raise TrainingError(f"--resume=true but {out}/checkpoints/last does not exist: nothing to resume")
+        return ckpt
+    if out.exists() and any(out.iterdir()):
+        raise TrainingError(f"output folder {out} exists and is not empty: pass --resume=true or another --output_dir")
+    out.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+def load_splits(opts: RunOptions) -> tuple[EpisodeArrays, EpisodeArrays | None, float]:
+    t0 = time.perf_counter()
+    train = load_episodes(opts.dataset_root, split=opts.train_split)
+    if train.num_frames == 0:
+        raise TrainingError(f"{opts.dataset_root} has no {opts.train_split!r} episodes to train on")
+    val = None
+    if opts.val_split:
+        try:
+            val = load_episodes(opts.dataset_root, split=opts.val_split)
+        except ValueError:
+            val = None
+        if val is not None and val.num_frames == 0:
+            val = None
+    return train, val, time.perf_counter() - t0
+
+
+def dataset_stats(arrays: EpisodeArrays) -> dict[str, dict[str, np.ndarray]]:
+    """min/max (and mean/std) per feature of the training split: what the processors and buffers use."""
+    return {
+        STATE: minmax_stats(arrays.state),
+        TACTILE: minmax_stats(arrays.tactile),
+        ACTION: minmax_stats(arrays.action),
+    }
+
+
+def policy_features(arrays: EpisodeArrays) -> tuple[dict, dict]:
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    inputs = {
+        STATE: PolicyFeature(type=FeatureType.STATE, shape=(arrays.n_joints,)),
+        TACTILE: PolicyFeature(type=FeatureType.STATE, shape=(arrays.n_tactile,)),
+    }
+    outputs = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(arrays.n_joints,))}
+    return inputs, outputs
+
+
+def previous_command(arrays: EpisodeArrays) -> np.ndarray:
+    """action[t-1] for every frame; an episode's first frame pairs with its own command (as lerobot pads)."""
+    prev = np.empty_like(arrays.action)
+    prev[1:] = arrays.action[:-1]
+    prev[arrays.starts] = arrays.action[arrays.starts]
+    return prev
+
+
+def _normalize(x: np.ndarray, stats: dict[str, np.ndarray]) -> np.ndarray:
+    span = stats["max"] - stats["min"]
+    span = np.where(span == 0, 1e-8, span)
+    return (2 * (x - stats["min"]) / span - 1).astype(np.float32)
+
+
+class Progress:
+    """tqdm over steps with loss and samples/s, or periodic log lines when disabled."""
+
+    def __init__(self, total: int, initial: int, enabled: bool, desc: str) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True, smoothing=0.1)
+
+    def update(self, n: int, loss: float, rate: float) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+            self.bar.set_postfix(loss=f"{loss:.4g}", samples_s=f"{rate:,.0f}", refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# =====================================================================================================
+# Phase 1: self-touch FCN
+# =====================================================================================================
+
+
+def selftouch_tensors(
+    arrays: EpisodeArrays, stats: dict, pairing: str, aux_target: str, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """X = [q_t, command] normalised to [-1, 1]; Y = [T_t, aux] in [0, 1] (the final GELU's range)."""
+    q = _normalize(arrays.state, stats[STATE])
+    cmd_raw = previous_command(arrays) if pairing == "prev" else arrays.action
+    cmd = _normalize(cmd_raw, stats[ACTION])
+    tac = _normalize(arrays.tactile, stats[TACTILE])
+    aux = cmd if aux_target == "command" else q
+    X = np.concatenate([q, cmd], axis=1)
+    Y = np.concatenate([(tac + 1) / 2, (aux + 1) / 2], axis=1)
+    return torch.from_numpy(X).to(device), torch.from_numpy(Y).to(device)
+
+
+def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
+    """Phase 1 with the fused step. `config` is a TasaSelftouchConfig (profile, sizes, pairing, weights)."""
+    from tasa_data.policies.fused_fcn import FusedFCNTrainer
+    from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
+    from tasa_data.policies.processor_tasa_selftouch import make_tasa_selftouch_pre_post_processors
+
+    device = resolve_device(opts.device)
+    if opts.threads > 0:
+        torch.set_num_threads(opts.threads)
+    resume_from = prepare_output(opts)
+    train, val, load_s = load_splits(opts)
+    log.info(
+        "loaded %d train / %d test frames in %.2f s", train.num_frames, 0 if val is None else val.num_frames, load_s
+    )
+
+    if resume_from is not None:
+        policy = TasaSelftouchPolicy.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
+        config = policy.config
+        stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
+    else:
+        config.device = device.type
+        config.input_features, config.output_features = policy_features(train)
+        stats = dataset_stats(train)
+        torch.manual_seed(opts.seed)
+        policy = TasaSelftouchPolicy(config, dataset_stats=stats)
+    config.device = device.type
+    policy.to(device)
+    pre, post = make_tasa_selftouch_pre_post_processors(config, dataset_stats=stats)
+
+    X, Y = selftouch_tensors(train, stats, config.pairing, config.aux_target, device)
+    Xv = Yv = None
+    if val is not None:
+        Xv, Yv = selftouch_tensors(val, stats, config.pairing, config.aux_target, device)
+    p = config.profile
+    w_aux = 0.0 if config.aux_target == "none" else config.aux_loss_weight
+    colw = torch.cat(
+        [
+            torch.full((p.n_tactile,), config.tactile_loss_weight / p.n_tactile),
+            torch.full((p.n_joints,), w_aux / p.n_joints),
+        ]
+    )
+    trainer = FusedFCNTrainer(policy.fcn, colw, config.dropout, lr=opts.lr, device=device)
+
+    gen = torch.Generator(device=device)
+    gen.manual_seed(opts.seed)
+    n = X.shape[0]
+    B = opts.batch_size
+    steps_per_epoch = n // B
+    if steps_per_epoch == 0:
+        raise TrainingError(f"{n} training frames is fewer than one batch of {B}: lower --batch_size")
+    history: list[dict[str, Any]] = []
+    epoch0 = 0
+    if resume_from is not None:
+        tensors, progress = checkpoints.load_training_state(resume_from)
+        trainer.exp_avg.copy_(tensors["exp_avg"])
+        trainer.exp_avg_sq.copy_(tensors["exp_avg_sq"])
+        trainer.step_count.copy_(tensors["step_count"])
+        gen.set_state(tensors["generator"])
+        epoch0, history = int(progress["epoch"]), list(progress["history"])
+        log.info("resumed from %s at epoch %d", resume_from, epoch0)
+    if opts.compile:
+        trainer.compile()
+
+    mean_pred = None
+    if Yv is not None:
+        mean_pred = float((((Yv - Y.mean(0)) ** 2) * trainer.colw).sum(1).mean())
+
+    def validate(epoch: int, record: dict[str, Any]) -> None:
+        if Xv is None:
+            return
+        val_loss, per_col = trainer.evaluate(Xv, Yv)
+        record.update(
+            val_loss=val_loss, val_tactile_mse=float(per_col[: p.n_tactile].mean()), val_mean_predictor=mean_pred
+        )
+
+    def checkpoint(epoch: int) -> None:
+        trainer.write_to(policy.fcn)
+        checkpoints.save_checkpoint(
+            opts.output_dir,
+            epoch * steps_per_epoch,
+            policy,
+            pre,
+            post,
+            {
+                "exp_avg": trainer.exp_avg,
+                "exp_avg_sq": trainer.exp_avg_sq,
+                "step_count": trainer.step_count,
+                "generator": gen.get_state(),
+            },
+            {"epoch": epoch, "history": history, "policy": "tasa_selftouch"},
+        )
+
+    K = max(1, opts.steps_per_call)
+    total_steps = opts.epochs * steps_per_epoch
+    bar = Progress(total_steps, epoch0 * steps_per_epoch, opts.progress, "tasa-train selftouch")
+    t_start = time.perf_counter()
+    samples_done = 0
+    last_loss = math.nan
+    try:
+        for epoch in range(epoch0, opts.epochs):
+            perm = torch.randperm(n, device=device, generator=gen)[: steps_per_epoch * B].view(steps_per_epoch, B)
+            losses = []
+            for s in range(0, steps_per_epoch, K):
+                t0 = time.perf_counter()
+                chunk = perm[s : s + K]
+                if chunk.shape[0] < K and opts.compile:
+                    # A short tail would compile a second graph; run it eagerly instead.
+                    fn, trainer._compiled = trainer._compiled, None
+                    out = trainer.run(X, Y, chunk, gen)
+                    trainer._compiled = fn
+                else:
+                    out = trainer.run(X, Y, chunk, gen)
+                losses.append(out)
+                samples_done += chunk.numel()
+                if opts.progress:
+                    last_loss = float(out[-1])
+                    bar.update(chunk.shape[0], last_loss, chunk.numel() / max(time.perf_counter() - t0, 1e-9))
+            record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(torch.cat(losses).mean())}
+            last_loss = record["train_loss"]
+            is_last = epoch + 1 == opts.epochs
+            if is_last or (opts.eval_every and (epoch + 1) % opts.eval_every == 0):
+                validate(epoch + 1, record)
+            history.append(record)
+            if not is_last and opts.save_every and (epoch + 1) % opts.save_every == 0:
+                checkpoint(epoch + 1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    checkpoint(opts.epochs)
+    final = opts.output_dir / checkpoints.PRETRAINED_DIR
+    if final.exists():
+        shutil.rmtree(final)
+    checkpoints.save_pretrained(final, policy, pre, post)
+    metrics = {
+        "policy": "tasa_selftouch",
+        "dataset": str(opts.dataset_root),
+        "device": device.type,
+        "compiled": opts.compile,
+        "train_frames": n,
+        "val_frames": 0 if Xv is None else int(Xv.shape[0]),
+        "epochs": opts.epochs,
+        "steps": opts.epochs * steps_per_epoch,
+        "batch_size": B,
+        "samples_this_run": samples_done,
+        "wall_s_this_run": wall,
+        "samples_per_s": samples_done / wall if wall > 0 else 0.0,
+        "dataset_load_s": load_s,
+        "final_train_loss": last_loss,
+        "history": history,
+    }
+    vals = [h for h in history if "val_loss" in h]
+    if vals:
+        metrics.update(
+            final_val_loss=vals[-1]["val_loss"],
+            final_val_tactile_mse=vals[-1]["val_tactile_mse"],
+            val_mean_predictor=mean_pred,
+        )
+    checkpoints.write_metrics(opts.output_dir, metrics)
+    checkpoints.plot_curve(opts.output_dir, history, "tasa_selftouch")
+    return metrics
+
+
+def _scalers(policy: Any) -> dict[str, Any]:
+    return {STATE: policy.state_scaler, TACTILE: policy.tactile_scaler, ACTION: policy.action_scaler}
+
+
+# =====================================================================================================
+# Phase 2: motion LSTM
+# =====================================================================================================
+
+
+def sequence_tensors(arrays: EpisodeArrays, stats: dict, device: torch.device) -> dict[str, torch.Tensor]:
+    """Whole episodes padded to the longest: state/tactile (E, L, dim), action (E, L+1, n) with a leading
+    command (action[t-1]; the first frame's own command), and observation.state_is_pad (E, L)."""
+    E, L = arrays.num_episodes, int(arrays.lengths.max())
+    q = _normalize(arrays.state, stats[STATE])
+    t = _normalize(arrays.tactile, stats[TACTILE])
+    a = _normalize(arrays.action, stats[ACTION])
+    Q = np.zeros((E, L, q.shape[1]), np.float32)
+    T = np.zeros((E, L, t.shape[1]), np.float32)
+    A = np.zeros((E, L + 1, a.shape[1]), np.float32)
+    pad = np.ones((E, L), bool)
+    for k in range(E):
+        sl = arrays.episode_slice(k)
+        n = sl.stop - sl.start
+        Q[k, :n], T[k, :n] = q[sl], t[sl]
+        A[k, 0], A[k, 1 : n + 1] = a[sl][0], a[sl]
+        # Padding repeats the last frame (as lerobot does) and is masked out of the loss.
+        Q[k, n:], T[k, n:], A[k, n + 1 :] = q[sl][-1], t[sl][-1], a[sl][-1]
+        pad[k, :n] = False
+    out = {STATE: Q, TACTILE: T, ACTION: A, f"{STATE}_is_pad": pad}
+    return {k: torch.from_numpy(v).to(device) for k, v in out.items()}
+
+
+def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
+    """Phase 2: teacher-forced next-step prediction with full BPTT over whole episodes; FCN frozen."""
+    from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
+    from tasa_data.policies.processor_tasa_motion import make_tasa_motion_pre_post_processors
+
+    device = resolve_device(opts.device)
+    if opts.threads > 0:
+        torch.set_num_threads(opts.threads)
+    resume_from = prepare_output(opts)
+    train, val, load_s = load_splits(opts)
+    log.info(
+        "loaded %d train / %d test episodes in %.2f s",
+        train.num_episodes,
+        0 if val is None else val.num_episodes,
+        load_s,
+    )
+    if resume_from is not None:
+        policy = TasaMotionPolicy.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
+        config = policy.config
+        stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
+    else:
+        config.input_features, config.output_features = policy_features(train)
+        stats = dataset_stats(train)
+        torch.manual_seed(opts.seed)
+        policy = TasaMotionPolicy(config, dataset_stats=stats)
+    config.device = device.type
+    policy.to(device)
+    pre, post = make_tasa_motion_pre_post_processors(config, dataset_stats=stats)
+    frozen_before = None
+    if policy.selftouch is not None:
+        frozen_before = {k: v.detach().clone() for k, v in policy.selftouch.state_dict().items()}
+
+    data = sequence_tensors(train, stats, device)
+    vdata = sequence_tensors(val, stats, device) if val is not None else None
+    params = policy.get_optim_params()
+    fused = {"fused": True} if device.type in ("cpu", "cuda") else {}
+    optim = torch.optim.Adam(params, lr=opts.lr, **fused)
+    gen = torch.Generator(device="cpu")
+    gen.manual_seed(opts.seed)
+    torch.manual_seed(opts.seed)
+    history: list[dict[str, Any]] = []
+    epoch0 = 0
+    if resume_from is not None:
+        tensors, progress = checkpoints.load_training_state(resume_from)
+        _load_adam(optim, params, tensors)
+        gen.set_state(tensors["generator"])
+        torch.set_rng_state(tensors["torch_rng"])
+        epoch0, history = int(progress["epoch"]), list(progress["history"])
+    E = data[STATE].shape[0]
+    B = min(opts.batch_size, E)
+    steps_per_epoch = math.ceil(E / B)
+    frames_per_epoch = int((~data[f"{STATE}_is_pad"]).sum())
+
+    def batch_of(d: dict[str, torch.Tensor], rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: v[rows] for k, v in d.items()}
+
+    def validate(record: dict[str, Any]) -> None:
+        if vdata is None:
+            return
+        policy.eval()
+        with torch.no_grad():
+            loss, m = policy.forward(vdata)
+        policy.train()
+        record.update(val_loss=float(loss), val_tactile_mse=m["tactile_mse"], val_action_mse=m["action_mse"])
+
+    def checkpoint(epoch: int) -> None:
+        tensors = _adam_tensors(optim, params)
+        tensors.update(generator=gen.get_state(), torch_rng=torch.get_rng_state())
+        checkpoints.save_checkpoint(
+            opts.output_dir,
+            epoch * steps_per_epoch,
+            policy,
+            pre,
+            post,
+            tensors,
+            {"epoch": epoch, "history": history, "policy": "tasa_motion"},
+        )
+
+    policy.train()
+    bar = Progress(
+        opts.epochs * steps_per_epoch, epoch0 * steps_per_epoch, opts.progress, f"tasa-train motion {config.variant}"
+    )
+    t_start = time.perf_counter()
+    frames_done = 0
+    last_loss = math.nan
+    try:
+        for epoch in range(epoch0, opts.epochs):
+            perm = torch.randperm(E, generator=gen).to(device)
+            losses = []
+            for s in range(steps_per_epoch):
+                t0 = time.perf_counter()
+                rows = perm[s * B : (s + 1) * B]
+                batch = batch_of(data, rows)
+                loss, _ = policy.forward(batch)
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                optim.step()
+                losses.append(float(loss.detach()))
+                n_frames = int((~batch[f"{STATE}_is_pad"]).sum())
+                frames_done += n_frames
+                bar.update(1, losses[-1], n_frames / max(time.perf_counter() - t0, 1e-9))
+            record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": float(np.mean(losses))}
+            last_loss = record["train_loss"]
+            is_last = epoch + 1 == opts.epochs
+            if is_last or (opts.eval_every and (epoch + 1) % opts.eval_every == 0):
+                validate(record)
+            history.append(record)
+            if not is_last and opts.save_every and (epoch + 1) % opts.save_every == 0:
+                checkpoint(epoch + 1)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    if frozen_before is not None:
+        after = policy.selftouch.state_dict()
+        if any(not torch.equal(frozen_before[k], after[k]) for k in frozen_before):
+            raise TrainingError("the frozen self-touch FCN changed during motion training (a bug: please report)")
+    checkpoint(opts.epochs)
+    final = opts.output_dir / checkpoints.PRETRAINED_DIR
+    if final.exists():
+        shutil.rmtree(final)
+    checkpoints.save_pretrained(final, policy, pre, post)
+    metrics = {
+        "policy": "tasa_motion",
+        "variant": config.variant,
+        "dataset": str(opts.dataset_root),
+        "device": device.type,
+        "train_episodes": E,
+        "frames_per_epoch": frames_per_epoch,
+        "epochs": opts.epochs,
+        "steps": opts.epochs * steps_per_epoch,
+        "batch_size": B,
+        "wall_s_this_run": wall,
+        "frames_per_s": frames_done / wall if wall > 0 else 0.0,
+        "dataset_load_s": load_s,
+        "final_train_loss": last_loss,
+        "history": history,
+    }
+    vals = [h for h in history if "val_loss" in h]
+    if vals:
+        metrics.update(final_val_loss=vals[-1]["val_loss"], final_val_tactile_mse=vals[-1]["val_tactile_mse"])
+    checkpoints.write_metrics(opts.output_dir, metrics)
+    checkpoints.plot_curve(opts.output_dir, history, f"tasa_motion {config.variant}")
+    return metrics
+
+
+def _adam_tensors(optim: torch.optim.Optimizer, params: list) -> dict[str, torch.Tensor]:
+    out = {}
+    for i, p in enumerate(params):
+        st = optim.state.get(p, {})
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            if key in st:
+                out[f"p{i}.{key}"] = torch.as_tensor(st[key]).detach().cpu()
+    return out
+
+
+def _load_adam(optim: torch.optim.Optimizer, params: list, tensors: dict[str, torch.Tensor]) -> None:
+    for i, p in enumerate(params):
+        if f"p{i}.exp_avg" in tensors:
+            optim.state[p] = {
+                "exp_avg": tensors[f"p{i}.exp_avg"].to(p.device),
+                "exp_avg_sq": tensors[f"p{i}.exp_avg_sq"].to(p.device),
+                "step": tensors[f"p{i}.step"].to(device=p.device, dtype=torch.float32),
+            }

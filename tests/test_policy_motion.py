@@ -1,0 +1,128 @@
+"""The motion LSTM as a lerobot policy: Table II shapes per variant, the frozen FCN, rollouts, select_action."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from policy_data import selftouch_checkpoint
+
+from tasa_data.hand import DEFAULT_PROFILE, FOUR_FINGER_PROFILE, MOTION_VARIANTS
+from tasa_data.policies.configuration_tasa_motion import TasaMotionConfig
+from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
+
+
+@pytest.fixture(scope="module")
+def st_paths(tmp_path_factory):
+    base = tmp_path_factory.mktemp("selftouch")
+    return {
+        "default": selftouch_checkpoint(base / "default", DEFAULT_PROFILE),
+        "four": selftouch_checkpoint(base / "four", FOUR_FINGER_PROFILE),
+    }
+
+
+def make(st_paths, variant="rt_self", profile=DEFAULT_PROFILE, **kw) -> TasaMotionPolicy:
+    cfg = TasaMotionConfig(device="cpu", push_to_hub=False, variant=variant, **kw)
+    cfg.set_profile(profile)
+    if variant != "rt_only":
+        cfg.selftouch_path = str(st_paths["default" if profile is DEFAULT_PROFILE else "four"])
+    return TasaMotionPolicy(cfg)
+
+
+def lstm_params(n_in: int, hidden: int = 100) -> int:
+    return 4 * hidden * (n_in + hidden) + 8 * hidden
+
+
+@pytest.mark.parametrize("profile", [DEFAULT_PROFILE, FOUR_FINGER_PROFILE], ids=["index_thumb", "four_finger"])
+@pytest.mark.parametrize("variant", MOTION_VARIANTS)
+def test_shapes_and_trainable_parameters_follow_table_ii(st_paths, variant, profile):
+    policy = make(st_paths, variant, profile)
+    n, nt = profile.n_joints, profile.n_tactile
+    n_in = {"rt_self": n + 2 * nt, "rt_only": n + nt, "rt_ext": n + 2 * nt}[variant]
+    assert policy.cell.input_size == n_in == profile.motion_input_dim(variant)
+    assert policy.cell.hidden_size == 100
+    dec = [m for m in policy.decoder if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in dec] == [(100, 128), (128, nt + 2 * n)]
+    trainable = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    assert trainable == lstm_params(n_in) + (100 * 128 + 128) + (128 * (nt + 2 * n) + nt + 2 * n)
+    if profile is DEFAULT_PROFILE:
+        assert n_in == {"rt_self": 368, "rt_only": 188, "rt_ext": 368}[variant]
+        assert nt + 2 * n == 196
+    assert (policy.selftouch is None) == (variant == "rt_only")
+
+
+def test_frozen_fcn_gets_no_gradient_and_stays_in_eval_mode(st_paths):
+    policy = make(st_paths, "rt_self")
+    before = {k: v.clone() for k, v in policy.selftouch.state_dict().items()}
+    policy.train()
+    assert policy.training and not policy.selftouch.training
+    assert all(not p.requires_grad for p in policy.selftouch.parameters())
+    opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-2)
+    B, L = 4, 6
+    batch = {
+        "observation.state": torch.rand(B, L, 8) * 2 - 1,
+        "observation.tactile": torch.rand(B, L, 180) * 2 - 1,
+        "action": torch.rand(B, L + 1, 8) * 2 - 1,
+    }
+    for _ in range(3):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert all(p.grad is None for p in policy.selftouch.parameters())
+    assert policy.cell.weight_ih.grad is not None
+    for k, v in policy.selftouch.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
+@pytest.mark.parametrize("variant", MOTION_VARIANTS)
+def test_closed_loop_rollout_shapes_and_teacher_forcing_paths_agree(st_paths, variant):
+    policy = make(st_paths, variant, selftouch_source="measured").eval()
+    B, L = 3, 9
+    q, T, c = torch.rand(B, L, 8), torch.rand(B, L, 180), torch.rand(B, L + 1, 8)
+    y_fused = policy.rollout(q, T, c, mix=1.0)
+    assert y_fused.shape == (B, L, 196)
+    # The step-by-step loop with (almost) full teacher forcing equals the fused LSTM call.
+    torch.testing.assert_close(policy.rollout(q, T, c, mix=1.0 - 1e-7), y_fused, rtol=1e-4, atol=1e-5)
+    closed = make(st_paths, variant).eval().rollout(q, T, c, mix=0.0)
+    assert closed.shape == (B, L, 196) and torch.isfinite(closed).all()
+
+
+def test_select_action_keeps_state_until_reset(st_paths):
+    policy = make(st_paths, "rt_self").eval()
+    frame = {"observation.state": torch.zeros(8), "observation.tactile": torch.zeros(180)}  # unbatched, as at inference
+    a1 = policy.select_action(frame)
+    a2 = policy.select_action(frame)
+    assert a1.shape == (1, 8)
+    assert not torch.allclose(a1, a2), "the recurrent state should change the second answer"
+    pred = policy.last_prediction_physical()
+    assert pred["tactile"].shape == (1, 180) and pred["action"].shape == (1, 8)
+    policy.reset()
+    assert policy.last_prediction_physical() is None
+    torch.testing.assert_close(policy.select_action(frame), a1)
+    # Ticks equal a teacher-forced rollout over the same frames (measured self-touch, rt_only).
+    tf = make(st_paths, "rt_only").eval()
+    q, T = torch.rand(1, 5, 8), torch.rand(1, 5, 180)
+    y = tf.rollout(q, T, torch.cat([q[:, :1], q], dim=1))
+    steps = [tf.select_action({"observation.state": q[:, t], "observation.tactile": T[:, t]}) for t in range(5)]
+    torch.testing.assert_close(torch.stack(steps, 1), tf.split(y)[2], rtol=1e-4, atol=1e-5)
+
+
+def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path):
+    st_copy = tmp_path / "st"
+    shutil.copytree(st_paths["default"], st_copy)
+    cfg = TasaMotionConfig(device="cpu", push_to_hub=False, variant="rt_ext", selftouch_path=str(st_copy))
+    policy = TasaMotionPolicy(cfg).eval()
+    policy.save_pretrained(tmp_path / "motion")
+    shutil.rmtree(st_copy)  # the motion checkpoint carries the frozen FCN itself
+    loaded = TasaMotionPolicy.from_pretrained(tmp_path / "motion")
+    assert loaded.config.selftouch_pairing == "prev" and loaded.config.variant == "rt_ext"
+    q, T, c = torch.rand(2, 4, 8), torch.rand(2, 4, 180), torch.rand(2, 5, 8)
+    torch.testing.assert_close(loaded.rollout(q, T, c), policy.rollout(q, T, c), rtol=0, atol=0)
+    assert not loaded.selftouch.training
+
+
+def test_missing_selftouch_checkpoint_is_a_clear_error():
+    with pytest.raises(ValueError, match="selftouch_path"):
+        TasaMotionPolicy(TasaMotionConfig(device="cpu", variant="rt_self"))

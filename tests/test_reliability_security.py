@@ -1,0 +1,251 @@
+"""Security hygiene: nothing is unpickled, nothing listens beyond loopback, writes stay in the dataset root,
+and the XELA client refuses messages larger than its bound."""
+
+from __future__ import annotations
+
+import ast
+import contextlib
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from reliability.paths import is_within, snapshot, written_outside  # noqa: E402
+from tasa_data.datasets import sidecar  # noqa: E402
+from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key  # noqa: E402
+
+PACKAGE = ROOT / "tasa_data"
+PICKLE_ALLOWED = {PACKAGE / "datasets" / "import_pickle.py"}
+
+
+def _calls(tree: ast.AST):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name):
+                yield node, f.value.id, f.attr
+
+
+def _kw(node: ast.Call, name: str):
+    for k in node.keywords:
+        if k.arg == name:
+            return k.value
+    return None
+
+
+def _is_const(node, value) -> bool:
+    return isinstance(node, ast.Constant) and node.value is value
+
+
+def test_nothing_in_the_package_unpickles_outside_the_pickle_importer():
+    problems = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path in PICKLE_ALLOWED:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        where = path.relative_to(ROOT)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import | ast.ImportFrom):
+                names = [a.name for a in node.names] + ([node.module] if isinstance(node, ast.ImportFrom) else [])
+                bad = [n for n in names if n and n.split(".")[0] in ("pickle", "cPickle", "dill", "shelve", "marshal")]
+                if bad:
+                    problems.append(f"{where}:{node.lineno} imports {bad}")
+        for node, obj, attr in _calls(tree):
+            if obj == "torch" and attr == "load" and not _is_const(_kw(node, "weights_only"), True):
+                problems.append(f"{where}:{node.lineno} torch.load without weights_only=True")
+            if obj in ("np", "numpy") and attr == "load" and _is_const(_kw(node, "allow_pickle"), True):
+                problems.append(f"{where}:{node.lineno} np.load(allow_pickle=True)")
+            if obj in ("pd", "pandas") and attr == "read_pickle":
+                problems.append(f"{where}:{node.lineno} pandas.read_pickle")
+            if obj == "yaml" and attr in ("load", "unsafe_load", "full_load"):
+                problems.append(f"{where}:{node.lineno} yaml.{attr} (use yaml.safe_load)")
+            if obj == "joblib" and attr == "load":
+                problems.append(f"{where}:{node.lineno} joblib.load")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_pickle_importer_refuses_to_unpickle_unless_asked():
+    text = (PACKAGE / "datasets" / "import_pickle.py").read_text(encoding="utf-8")
+    assert "allow_pickle" in text and "find_class" in text  # an explicit opt-in and a restricted unpickler
+
+
+def test_nothing_binds_a_wildcard_address_in_the_package():
+    problems = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        text = path.read_text(encoding="utf-8")
+        for n, line in enumerate(text.splitlines(), 1):
+            if "0.0.0.0" in line or "INADDR_ANY" in line or "'::'" in line or '"::"' in line:
+                problems.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    assert not problems, "\n".join(problems)
+
+
+def _listening_addresses_of_this_process() -> list[str]:
+    """Local addresses of the TCP sockets this process listens on (from /proc)."""
+    inodes = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        with contextlib.suppress(OSError):
+            target = fd.readlink().as_posix()
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = []
+    for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
+        with contextlib.suppress(OSError):
+            for line in Path(table).read_text().splitlines()[1:]:
+                cols = line.split()
+                if cols[3] != "0A" or cols[9] not in inodes:  # 0A = LISTEN
+                    continue
+                hexaddr = cols[1].split(":")[0]
+                raw = bytes.fromhex(hexaddr)
+                # /proc prints each 32-bit word in host (little-endian) order.
+                raw = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+                out.append(socket.inet_ntop(family, raw))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="needs /proc")
+def test_a_running_fake_rig_listens_on_loopback_only():
+    from tasa_data.recorders.rig import Rig, RigConfig
+
+    before = set(_listening_addresses_of_this_process())
+    rig = Rig(RigConfig().with_backend("fake"))
+    with rig:
+        addrs = _listening_addresses_of_this_process()
+        assert rig.fakes["xela"].url.startswith("ws://127.0.0.1:")
+    new = [a for a in addrs if a not in before] or addrs
+    assert new, "the fake XELA server should be listening"
+    assert all(a in ("127.0.0.1", "::1") for a in addrs), addrs
+
+
+# ----- writes stay inside the dataset root -----
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 10**12))
+def test_episode_file_paths_stay_inside_the_root(tmp_path_factory, index):
+    from tasa_data.datasets import writer
+
+    root = tmp_path_factory.getbasetemp() / "ds"
+    for p in (writer.ground_truth_path(root, index), writer._journal_path(root, index)):
+        assert is_within(root, p)
+
+
+def _frames(n: int, task_string: str) -> dict:
+    profile = DEFAULT_PROFILE
+    rng = np.random.default_rng(0)
+    tick = 10**12 + np.arange(n, dtype=np.int64) * 10**8
+    f = {
+        "observation.state": rng.normal(size=(n, profile.n_joints)).astype(np.float32),
+        "observation.tactile": rng.normal(size=(n, profile.n_tactile)).astype(np.float32),
+        "action": rng.normal(size=(n, profile.n_joints)).astype(np.float32),
+        "task": task_string,
+    }
+    for s in TIMING_STREAMS:
+        f[timing_key(s)] = tick.reshape(n, 1)
+    return f
+
+
+def test_hostile_names_in_records_and_ids_write_nothing_outside_the_root(tmp_path):
+    from tasa_data.datasets.tasks import get_task
+    from tasa_data.datasets.writer import DatasetWriter
+
+    base = tmp_path / "area"
+    base.mkdir()
+    root = base / "ds"
+    before = snapshot(base)
+    task = get_task("self_touch")
+    w = DatasetWriter(root, "self_touch", repo_id="../../../../tmp/escape", rig="sim").open()
+    try:
+        rec = sidecar.EpisodeRecord(
+            episode_index=999999,  # the writer numbers episodes itself
+            task="self_touch",
+            calibration_id="../../../calib",
+            extra={"path": "../../outside", "/abs": "/etc/passwd"},
+        )
+        gt = {"../../gt_escape": np.zeros(3), "/abs/gt": np.ones(3)}
+        idx = w.write_episode(_frames(5, task.task_string({})), rec, ground_truth=gt)
+    finally:
+        w.close()
+    assert idx == 0
+    assert written_outside(base, before, root) == []
+    assert not (tmp_path / "escape").exists()
+
+
+@pytest.mark.parametrize("task", ["../../evil", "/etc/passwd", "self_touch/../../x"])
+def test_a_task_name_cannot_name_a_path(tmp_path, task):
+    from tasa_data.datasets.writer import DatasetWriter
+
+    before = snapshot(tmp_path)
+    with pytest.raises((ValueError, KeyError, RuntimeError)):
+        DatasetWriter(tmp_path / "ds", task).open()
+    assert written_outside(tmp_path, before, tmp_path / "ds") == []
+
+
+# ----- the XELA client bounds message sizes -----
+class _OversizeServer:
+    """A loopback websocket server: valid frames, one oversized message on the first connection, then frames."""
+
+    def __init__(self, big_bytes: int) -> None:
+        from websockets.sync.server import serve
+
+        from tasa_data.drivers.fake.xela import FakeXelaServer
+
+        self._frames = FakeXelaServer()
+        self._big = "x" * big_bytes
+        self._connections = 0
+        self._stop = threading.Event()
+        self.server = serve(self._handle, "127.0.0.1", 0, compression=None, max_size=None)
+        self.thread = threading.Thread(target=self.server.serve_forever, name="xela-oversize", daemon=True)
+        self.thread.start()
+
+    @property
+    def url(self) -> str:
+        host, port = self.server.socket.getsockname()[:2]
+        return f"ws://{host}:{port}"
+
+    def _handle(self, ws) -> None:
+        self._connections += 1
+        first = self._connections == 1
+        counter = 0
+        with contextlib.suppress(Exception):
+            while not self._stop.is_set():
+                counter += 1
+                ws.send(self._frames.build_frame(counter, time.monotonic()))
+                if first and counter == 20:
+                    ws.send(self._big)
+                time.sleep(0.01)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.server.shutdown()
+        self.thread.join(5)
+
+
+def test_xela_client_refuses_an_oversized_message_and_keeps_streaming():
+    from tasa_data.drivers.xela import XelaConfig, XelaStream
+
+    server = _OversizeServer(big_bytes=256 * 1024)
+    stream = XelaStream(XelaConfig(url=server.url, max_message_bytes=64 * 1024, reconnect_min_s=0.05))
+    try:
+        stream.connect()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            h = stream.health()
+            if h["rejected"].get("too_large", 0) >= 1 and h["reconnects"] >= 1 and h["frames_received"] > 40:
+                break
+            time.sleep(0.05)
+        h = stream.health()
+        assert h["rejected"].get("too_large", 0) >= 1, h
+        assert h["reconnects"] >= 1, h
+        assert h["frames_received"] > 40, h  # frames keep coming after the refused message
+        assert stream.error() is None
+    finally:
+        stream.disconnect()
+        server.close()
