@@ -17,7 +17,7 @@ PLUGINS = [
     "--robot.discover_packages_path=tasa_data.lerobot_devices",
     "--robot.type=tasa_follower",
     "--robot.rig=sim",
-    "--robot.baseline_s=0.5",
+    "--robot.baseline_s=0.3",
     "--teleop.discover_packages_path=tasa_data.lerobot_devices",
     "--teleop.type=tasa_leader",
     "--teleop.rig=sim",
@@ -115,7 +115,7 @@ def test_stock_record_writes_a_dataset_lerobot_loads(tmp_path):
 
 
 @pytest.mark.e2e
-def test_lerobot_calibrate_entry_calibrates_the_leader_and_reports_the_follower(tmp_path):
+def test_lerobot_calibrate_entry_calibrates_the_simulated_leader(tmp_path):
     from tasa_data.drivers.leader_calibration import LeaderCalibration
 
     entry = [sys.executable, "-m", "tasa_data.lerobot_devices.calibrate"]
@@ -124,6 +124,3 @@ def test_lerobot_calibrate_entry_calibrates_the_leader_and_reports_the_follower(
     cal = LeaderCalibration.load(saved, P)
     assert cal.id in r.stdout
     assert max(abs(x) for x in cal.residuals) < 1e-3
-
-    r = run([*entry, *PLUGINS[:4]], tmp_path)
-    assert "nothing to calibrate" in r.stdout

@@ -163,6 +163,12 @@ def format_report(report: CheckReport) -> str:
     lines = [f"{report.root}: {report.episodes} episodes, {report.frames} frames: " + ("OK" if report.ok else "FAIL")]
     lines += [f"  problem: {p}" for p in report.problems]
     lines += [f"  warning: {w}" for w in report.warnings]
+    from tasa_data.datasets.info import coverage_text
+
+    cov = coverage_text(Path(report.root))
+    if cov:
+        lines.append("  coverage against the paper's protocol (not a failure):")
+        lines.extend("    " + line for line in cov.splitlines())
     return "\n".join(lines)
 
 

@@ -18,8 +18,8 @@ from typing import Any
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.tasks import OUTCOMES, SPLITS, Task, UnknownConditionError, get_task
 
-# The paper's self-touch data: 200 episodes x 400 steps (method.md section 2).
-PAPER_SELF_TOUCH_EPISODES = 200
+# The paper's self-touch data: 200 episodes x 400 steps (method.md section 2), from the catalogue.
+PAPER_SELF_TOUCH_EPISODES: int = get_task("self_touch").extra["paper_episodes"]
 DEFAULT_TRAIN_TARGET = 10
 DEFAULT_TEST_TARGET = 0
 

@@ -67,7 +67,18 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
             for (task, label, split), g in sorted(groups.items())
         ],
         "sync": {**sync, "stale": dict(sync["stale"])},
+        "coverage": coverage_text(root),
     }
+
+
+def coverage_text(root: Path) -> str:
+    """Which conditions still lack episodes for the paper's protocol, per split ("" if unknown task)."""
+    from tasa_data.datasets.coverage import coverage_for_root
+
+    try:
+        return coverage_for_root(root).format(only_lacking=True)
+    except (ValueError, KeyError):
+        return ""
 
 
 def format_info(d: dict[str, Any]) -> str:
@@ -95,4 +106,7 @@ def format_info(d: dict[str, Any]) -> str:
         )
     if d["faulted_kept"]:
         lines.append(f"  {d['faulted_kept']} faulted episodes kept (extra.fault in the sidecar)")
+    if d.get("coverage"):
+        lines.append("  coverage against the paper's protocol:")
+        lines.extend("    " + line for line in d["coverage"].splitlines())
     return "\n".join(lines)

@@ -129,6 +129,7 @@ TASKS: dict[str, Task] = {
         episode_steps=400,
         summary="free index-thumb motion with no object: pinches, rubbing, grazing, sustained contact",
         test_every=10,
+        extra={"paper_episodes": 200},  # the paper's phase-1 data: 200 episodes x 400 steps
     ),
     "pencil": Task(
         name="pencil",
