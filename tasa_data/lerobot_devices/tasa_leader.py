@@ -180,8 +180,9 @@ class TasaLeader(Teleoperator):
     def calibrate(self) -> None:
         """Calibrate the leader against a known pose with the toolkit's code, save the JSON, and use it.
 
-        Real rig: the person holds the leader in the pose and presses Enter. Simulated rig: the simulated
-        operator holds the leader in the pose (non-interactive).
+        Real rig: the person holds the leader in the pose (--teleop.calibration_pose_deg, default home) and
+        presses Enter. Simulated rig: non-interactive; the simulated operator holds the leader still and the
+        pose is the one the simulator knows it is in (the configured pose is not used).
         """
         if self.leader is None:
             raise LeaderTeleopError(f"{self} is not connected: connect(calibrate=False) first")
