@@ -83,7 +83,7 @@ STEPS: list[Callable[[DemoPlan], None]] = [record_pencil, record_self_touch, sho
 # The simulated world's SimRig.reset_episode currently calls SimulatedAllegro.set_q while holding its own lock,
 # and the hand's thread takes the two locks in the other order (through the contact torque): object tasks can
 # deadlock on it. Until that is fixed the demo records on the wire fakes unless --rig sim is asked.
-DEFAULT_RIG = "fake"
+DEFAULT_RIG = "sim"
 
 
 def _default_rig() -> str:

@@ -37,8 +37,12 @@ class RecordConfig:
     episodes: int = 1
     # Dataset folder; an existing dataset of the same task is resumed.
     root: str = "data/recording"
-    # LeRobot repo id stored in the dataset (default local/<folder name>); never pushed.
+    # LeRobot repo id stored in the dataset (default local/<folder name>).
     repo_id: str | None = None
+    # Upload the dataset to the Hugging Face Hub as --repo_id after the session (opt-in; off by default).
+    push_to_hub: bool = False
+    # With --push_to_hub: make the Hub repo private.
+    private: bool = True
     # Which rig: real (devices from the rig config), sim (simulated world) or fake (wire fakes, no world).
     rig: str = "sim"
     # Per-device backend and driver config; usually from --config_path rig.yaml (see docs/recording.md).
@@ -109,6 +113,8 @@ def record(cfg: RecordConfig) -> int:
     from tasa_data.recorders.session import RecordingSession, SessionSettings
 
     task, condition, frames, profile = _plan(cfg)
+    if cfg.push_to_hub and (not cfg.repo_id or cfg.repo_id.startswith("local/")):
+        raise CliError("--push_to_hub needs --repo_id=user/name (the Hub dataset to create or update)")
     devices = cfg.devices
     if cfg.rig in ("sim", "fake"):
         devices.with_backend(cfg.rig)
@@ -185,6 +191,13 @@ def record(cfg: RecordConfig) -> int:
         raise CliError(f"{len(async_writer.errors)} episodes could not be saved: {async_writer.errors[0]}")
     if saved < cfg.episodes and faulted:
         raise CliError(f"stopped after {saved}/{cfg.episodes} episodes: {faulted[-1].reason}")
+    if cfg.push_to_hub:
+        from tasa_data.datasets.hub import HubPushError, push_dataset
+
+        try:
+            push_dataset(cfg.root, cfg.repo_id or "", private=cfg.private)
+        except HubPushError as e:
+            raise CliError(str(e)) from None
     return 0
 
 
