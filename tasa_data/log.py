@@ -26,6 +26,17 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
+class _ShortTorchcodecWarning(logging.Filter):
+    """lerobot logs torchcodec's whole loading traceback when FFmpeg is missing; one line says it all."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "torchcodec" in str(record.msg) and "pyav" in str(record.msg):
+            record.msg = "torchcodec cannot be loaded here (no FFmpeg libraries): video features use pyav"
+            record.args = ()
+            record.levelno, record.levelname = logging.INFO, "INFO"
+        return True
+
+
 def setup_logging(level: str | int = "INFO") -> None:
     """Configure the root logger once (idempotent); later calls only change the level."""
     if isinstance(level, str):
@@ -39,4 +50,7 @@ def setup_logging(level: str | int = "INFO") -> None:
         handler.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%H:%M:%S"))
         root.addHandler(handler)
     root.setLevel(level)
+    torchcodec_logger = logging.getLogger("lerobot.utils.import_utils")
+    if not any(isinstance(f, _ShortTorchcodecWarning) for f in torchcodec_logger.filters):
+        torchcodec_logger.addFilter(_ShortTorchcodecWarning())
     logging.getLogger("tasa_data").setLevel(level)
