@@ -46,7 +46,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py $(BENCH)
 
 demo: $(STAMP)
-	$(PY) -m tasa_data.demo $(DEMO_ARGS)
+	$(PY) -m tasa_data.demo --fresh $(DEMO_ARGS)
 
 fuzz: $(STAMP)
 	$(PY) reliability/fuzz.py $(FUZZ_ARGS)

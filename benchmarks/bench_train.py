@@ -146,7 +146,9 @@ def main() -> int:
 
         epochs = 3 if args.quick else 20
         eager = tasa_train_rate(root, work, "eager", epochs, compile_=False)
-        compiled = None if args.quick else tasa_train_rate(root, work, "compiled", epochs, compile_=True)
+        # Compiling takes minutes on a loaded 2-core machine: opt in with TASA_BENCH_COMPILE=1.
+        want_compiled = os.environ.get("TASA_BENCH_COMPILE") == "1"
+        compiled = tasa_train_rate(root, work, "compiled", epochs, compile_=True) if want_compiled else None
         steps = 100 if args.quick else 400
         lr_rates = {w: lerobot_train_rate(root, work, steps, w) for w in (0, 2)}
         m_ticks = 20 if args.quick else 40

@@ -1,18 +1,25 @@
-"""`make demo`: record a few short pencil and self-touch episodes on the simulated rig and summarise them.
+"""`make demo`: the whole TaSA pipeline on the simulated rig, from recording to a success table, in one folder.
 
-    python -m tasa_data.demo [--out demo-out] [--episodes 2] [--episode-s 3] [--rig sim|fake]
+    python -m tasa_data.demo [--out demo-out] [--quick]
 
-Each step is a function taking the demo's `DemoPlan`, so later steps (training, evaluation) can be added
-to `STEPS` without touching the recording ones. `--rig sim` uses the simulated world
-(`tasa_data.sim.rig.SimRig`); `--rig fake` (the default for now, see DEFAULT_RIG) the wire fakes with a
-scripted operator.
+Steps (each prints the command a user would type, then its progress):
+ 1. record a few self-touch and pencil episodes with `tasa-record --rig sim` (real drivers over the wire fakes);
+ 2. add simulated demonstrations with `tasa-sim generate` (same world, no real-time pacing);
+ 3. `tasa-train selftouch` and `tasa-train motion` (RT only and RT+Self) with reduced epochs;
+ 4. `tasa-eval selftouch`, rollouts of both motion policies on a few pencil conditions, the success table,
+    the PCA figure and a Rerun recording of a held-out self-touch episode.
+Everything lands under --out; the last lines list the files. About 15 minutes on a 2-core machine
+(`--quick`: a smaller, faster run of the same steps).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shlex
+import shutil
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,89 +27,215 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
+PENCIL_RECORD_CONDITION = {"diameter": 0.7, "angle": -20}
+
 
 @dataclass
 class DemoPlan:
+    """Sizes of the demo run; `quick()` is the small version used by the tests."""
+
     out: Path
-    episodes: int = 2
-    episode_s: float = 3.0
     rig: str = "sim"
-    # What each step produced (dataset roots by name, ...), for the steps after it.
+    record_episodes: int = 2
+    record_episode_s: float = 6.0
+    self_touch_episodes: int = 60
+    self_touch_steps: int = 400
+    pencil_demos_per_condition: int = 4
+    pencil_steps: int = 150
+    selftouch_epochs: int = 150
+    motion_epochs: int = 150
+    trials: int = 3
     results: dict[str, object] = field(default_factory=dict)
 
-    def dataset(self, name: str) -> Path:
-        return self.out / name
+    @classmethod
+    def quick(cls, out: Path) -> DemoPlan:
+        return cls(
+            out,
+            record_episodes=1,
+            record_episode_s=2.0,
+            self_touch_episodes=12,
+            self_touch_steps=100,
+            pencil_demos_per_condition=1,
+            pencil_steps=60,
+            selftouch_epochs=5,
+            motion_epochs=3,
+            trials=1,
+        )
+
+    def path(self, *parts: str) -> Path:
+        return self.out.joinpath(*parts)
 
 
-PENCIL_CONDITION = {"diameter": 0.7, "angle": -20}
+def _say(message: str) -> None:
+    print(message, flush=True)
 
 
-def _record(plan: DemoPlan, name: str, task: str, condition: dict) -> None:
+def _run(prog: str, main: Callable[[list[str]], int], args: list[str]) -> None:
+    _say(f"$ {prog} {shlex.join(args)}")
+    rc = main(args)
+    if rc:
+        raise SystemExit(f"demo: `{prog}` failed (exit {rc}); see the message above")
+
+
+def record(plan: DemoPlan) -> None:
+    """A few episodes through the real recorder, so the demo shows the recording path end to end."""
     from tasa_data.recorders.record_cli import main as record_main
 
-    args = [
-        f"--rig={plan.rig}",
-        f"--task={task}",
-        f"--episodes={plan.episodes}",
-        f"--episode_s={plan.episode_s}",
-        "--headless=true",
-        "--baseline_s=0.5",
-        f"--root={plan.dataset(name)}",
-        "--log_level=WARNING",
-    ]
-    args += [f"--condition.{k}={v}" for k, v in condition.items()]
-    rc = record_main(args)
-    if rc != 0:
-        raise SystemExit(f"demo: recording {name} failed (exit {rc})")
-    plan.results[name] = plan.dataset(name)
+    for name, task, condition in (
+        ("self_touch", "self_touch", {}),
+        ("pencil", "pencil", PENCIL_RECORD_CONDITION),
+    ):
+        args = [
+            f"--rig={plan.rig}",
+            f"--task={task}",
+            f"--episodes={plan.record_episodes}",
+            f"--episode_s={plan.record_episode_s}",
+            "--headless=true",
+            "--baseline_s=0.5",
+            f"--root={plan.path('data', name)}",
+            "--log_level=WARNING",
+        ] + [f"--condition.{k}={v}" for k, v in condition.items()]
+        _run("tasa-record", record_main, args)
 
 
-def record_pencil(plan: DemoPlan) -> None:
-    """Pencil lead insertion, 0.7 mm at -20 deg (a training cell)."""
-    _record(plan, "pencil", "pencil", PENCIL_CONDITION)
+def generate(plan: DemoPlan) -> None:
+    """More demonstrations from the same simulated world, without real-time pacing."""
+    from tasa_data.datasets.tasks import get_task
+    from tasa_data.sim.cli import main as sim_main
+
+    _run(
+        "tasa-sim",
+        sim_main,
+        [
+            "generate",
+            f"--root={plan.path('data', 'self_touch')}",
+            "--task=self_touch",
+            f"--episodes={plan.self_touch_episodes}",
+            f"--steps={plan.self_touch_steps}",
+            "--seed=1000",
+            "--log_level=WARNING",
+        ],
+    )
+    pencil = get_task("pencil")
+    # Demonstrations on the training cells only (the paper's protocol); test cells are seen at rollout time.
+    for i, cond in enumerate(c for c in pencil.conditions() if pencil.split(c) == "train"):
+        _run(
+            "tasa-sim",
+            sim_main,
+            [
+                "generate",
+                f"--root={plan.path('data', 'pencil')}",
+                "--task=pencil",
+                f"--episodes={plan.pencil_demos_per_condition}",
+                f"--steps={plan.pencil_steps}",
+                f"--seed={2000 + 100 * i}",
+                "--log_level=WARNING",
+            ]
+            + [f"--condition.{k}={v}" for k, v in cond.items()],
+        )
 
 
-def record_self_touch(plan: DemoPlan) -> None:
-    """Free index-thumb motion, no object."""
-    _record(plan, "self_touch", "self_touch", {})
-
-
-def show_info(plan: DemoPlan) -> None:
-    """`tasa-dataset info` and `check` for every dataset recorded."""
+def show_data(plan: DemoPlan) -> None:
+    """`tasa-dataset info` for both datasets."""
     from tasa_data.datasets.cli import main as dataset_main
 
-    for name in ("pencil", "self_touch"):
-        if name in plan.results:
-            dataset_main(["info", f"--root={plan.results[name]}"])
-            dataset_main(["check", f"--root={plan.results[name]}"])
+    for name in ("self_touch", "pencil"):
+        _run("tasa-dataset", dataset_main, ["info", f"--root={plan.path('data', name)}"])
 
 
-STEPS: list[Callable[[DemoPlan], None]] = [record_pencil, record_self_touch, show_info]
+def train(plan: DemoPlan) -> None:
+    """Phase 1 (self-touch FCN), then phase 2 twice: RT only and RT+Self."""
+    from tasa_data.policies.train_cli import main as train_main
+
+    runs = plan.path("runs")
+    if runs.exists():  # a demo run is never resumed: start the training folders fresh
+        shutil.rmtree(runs)
+    common = ["--progress=false", "--log_level=WARNING"]
+    _run(
+        "tasa-train",
+        train_main,
+        [
+            "selftouch",
+            f"--dataset.root={plan.path('data', 'self_touch')}",
+            f"--output_dir={runs / 'selftouch'}",
+            f"--epochs={plan.selftouch_epochs}",
+            *common,
+        ],
+    )
+    selftouch = runs / "selftouch" / "pretrained_model"
+    for name, variant in (("rt_only", "rt_only"), ("rt_self", "rt_self")):
+        args = [
+            "motion",
+            f"--dataset.root={plan.path('data', 'pencil')}",
+            f"--output_dir={runs / name}",
+            f"--variant={variant}",
+            f"--epochs={plan.motion_epochs}",
+            "--dataset.val_split=none",
+            *common,
+        ]
+        if variant != "rt_only":
+            args.append(f"--selftouch.path={selftouch}")
+        _run("tasa-train", train_main, args)
+    plan.results["selftouch_ckpt"] = selftouch
+    plan.results["motion_ckpts"] = {
+        "RT only": runs / "rt_only" / "pretrained_model",
+        "RT+Self": runs / "rt_self" / "pretrained_model",
+    }
 
 
-# The simulated world's SimRig.reset_episode currently calls SimulatedAllegro.set_q while holding its own lock,
-# and the hand's thread takes the two locks in the other order (through the contact torque): object tasks can
-# deadlock on it. Until that is fixed the demo records on the wire fakes unless --rig sim is asked.
-DEFAULT_RIG = "sim"
+def evaluate(plan: DemoPlan) -> None:
+    """Self-touch figure and metrics, rollouts, the success table, PCA and a Rerun recording."""
+    from tasa_data.evaluation.demo_steps import evaluation_pipeline
+
+    arts = evaluation_pipeline(
+        plan.path("results"),
+        plan.path("data", "self_touch"),
+        plan.results["selftouch_ckpt"],
+        plan.results["motion_ckpts"],
+        task_root=plan.path("data", "pencil"),
+        trials=plan.trials,
+        steps=plan.pencil_steps,
+        progress=_say,
+    )
+    plan.results["artifacts"] = arts
 
 
-def _default_rig() -> str:
-    from tasa_data.recorders.rig import simrig_class
+STEPS: list[Callable[[DemoPlan], None]] = [record, generate, show_data, train, evaluate]
 
-    return "fake" if simrig_class() is None else DEFAULT_RIG
+
+def run(plan: DemoPlan) -> DemoPlan:
+    """Every step in order, with its duration; returns the plan with the results filled in."""
+    t_start = time.monotonic()
+    for i, step in enumerate(STEPS, start=1):
+        t0 = time.monotonic()
+        _say(f"\n[demo {i}/{len(STEPS)}] {step.__doc__.splitlines()[0]}")
+        step(plan)
+        _say(f"[demo {i}/{len(STEPS)}] {step.__name__} done in {time.monotonic() - t0:.0f} s")
+    arts = plan.results.get("artifacts")
+    _say(f"\ndemo finished in {time.monotonic() - t_start:.0f} s; everything is under {plan.out}:")
+    _say(f"  datasets   {plan.path('data', 'self_touch')}  {plan.path('data', 'pencil')}")
+    _say(f"  training   {plan.path('runs')}")
+    if arts is not None:
+        _say(arts.describe())
+    _say(f"open the recording with: rerun {plan.path('results', 'selftouch_episode.rrd')}")
+    return plan
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tasa_data.demo", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="demo-out", help="folder for the demo datasets (default ./demo-out)")
-    ap.add_argument("--episodes", type=int, default=2, help="episodes per task")
-    ap.add_argument("--episode-s", type=float, default=3.0, help="seconds per episode")
-    ap.add_argument("--rig", choices=("sim", "fake"), default=None, help=f"default: {DEFAULT_RIG}")
+    ap.add_argument("--out", default="demo-out", help="folder for everything the demo writes (default ./demo-out)")
+    ap.add_argument("--quick", action="store_true", help="a smaller, faster run of the same steps")
+    ap.add_argument("--fresh", action="store_true", help="delete --out first (otherwise datasets are extended)")
     args = ap.parse_args(argv)
-    plan = DemoPlan(Path(args.out), args.episodes, args.episode_s, args.rig or _default_rig())
-    print(f"demo: recording on the {plan.rig} rig into {plan.out}", file=sys.stderr)
-    for step in STEPS:
-        step(plan)
+    out = Path(args.out)
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    plan = DemoPlan.quick(out) if args.quick else DemoPlan(out)
+    _say(f"demo: the TaSA pipeline on the simulated rig into {out}{' (quick)' if args.quick else ''}")
+    from tasa_data.log import setup_logging
+
+    setup_logging("WARNING")
+    run(plan)
     return 0
 
 

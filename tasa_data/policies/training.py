@@ -264,6 +264,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     bar = Progress(total_steps, epoch0 * steps_per_epoch, opts.progress, "tasa-train selftouch")
     t_start = time.perf_counter()
     samples_done = 0
+    compile_s: float | None = None
     last_loss = math.nan
     try:
         for epoch in range(epoch0, opts.epochs):
@@ -280,7 +281,12 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
                 else:
                     out = trainer.run(X, Y, chunk, gen)
                 losses.append(out)
-                samples_done += chunk.numel()
+                if opts.compile and compile_s is None:
+                    # The first compiled call compiles; keep it out of the throughput figure.
+                    compile_s = time.perf_counter() - t0
+                    t_start += compile_s
+                else:
+                    samples_done += chunk.numel()
                 if opts.progress:
                     last_loss = float(out[-1])
                     bar.update(chunk.shape[0], last_loss, chunk.numel() / max(time.perf_counter() - t0, 1e-9))
@@ -305,6 +311,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "dataset": str(opts.dataset_root),
         "device": device.type,
         "compiled": opts.compile,
+        "compile_s": compile_s,
         "train_frames": n,
         "val_frames": 0 if Xv is None else int(Xv.shape[0]),
         "epochs": opts.epochs,

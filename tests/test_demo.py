@@ -1,0 +1,29 @@
+"""`make demo` in its quick form produces every artifact of the full pipeline."""
+
+import pytest
+
+from tasa_data.demo import DemoPlan, run
+
+
+@pytest.mark.e2e
+def test_quick_demo_writes_every_artifact(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    plan = run(DemoPlan.quick(tmp_path / "demo"))
+    arts = plan.results["artifacts"]
+    for name in (
+        "self-touch figure",
+        "self-touch metrics",
+        "success table",
+        "success table figure",
+        "PCA figure",
+        "Rerun recording",
+        "all numbers",
+    ):
+        assert arts.files[name].exists(), name
+        assert arts.files[name].stat().st_size > 0, name
+    for name in ("self_touch", "pencil"):
+        ds = LeRobotDataset(f"local/{name}", root=plan.path("data", name))
+        assert ds.num_episodes >= 2
+    assert (plan.path("runs", "rt_self", "pretrained_model") / "model.safetensors").exists()
+    assert (plan.path("runs", "selftouch", "pretrained_model") / "config.json").exists()
