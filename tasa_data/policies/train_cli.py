@@ -50,6 +50,12 @@ class CommonArgs:
     threads: int = 1
     # Hand profile of the dataset: "default" (index + thumb) or "four_finger"; "dataset" reads the sidecar.
     hand: str = "dataset"
+    # Upload the final pretrained_model/ to the Hugging Face Hub as --repo_id (opt-in; off by default).
+    push_to_hub: bool = False
+    # Hub model repo (user/name) for --push_to_hub.
+    repo_id: str = ""
+    # With --push_to_hub: make the Hub repo private.
+    private: bool = True
     log_level: str = "INFO"
 
 
@@ -142,6 +148,22 @@ def _profile(cfg: CommonArgs):
     return HandProfile.from_dict(d) if isinstance(d, dict) else get_profile("default")
 
 
+def _check_push(cfg: CommonArgs) -> None:
+    if cfg.push_to_hub and "/" not in cfg.repo_id:
+        raise CliError("--push_to_hub needs --repo_id=user/name (the Hub model repo to create or update)")
+
+
+def _push(cfg: CommonArgs) -> None:
+    if not cfg.push_to_hub:
+        return
+    from tasa_data.datasets.hub import HubPushError, push_checkpoint
+
+    try:
+        push_checkpoint(Path(cfg.output_dir) / "pretrained_model", cfg.repo_id, private=cfg.private)
+    except HubPushError as e:
+        raise CliError(str(e)) from None
+
+
 def _report(metrics: dict) -> None:
     import logging
 
@@ -154,6 +176,7 @@ def run_selftouch(cfg: SelftouchArgs) -> int:
     from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
     from tasa_data.policies.training import TrainingError, train_selftouch
 
+    _check_push(cfg)
     opts = _run_options(cfg, cfg.epochs, cfg.batch_size, cfg.lr, cfg.steps_per_call)
     try:
         config = TasaSelftouchConfig(
@@ -170,6 +193,7 @@ def run_selftouch(cfg: SelftouchArgs) -> int:
         _report(train_selftouch(opts, config))
     except (TrainingError, ValueError) as e:
         raise CliError(str(e)) from None
+    _push(cfg)
     return 0
 
 
@@ -177,6 +201,7 @@ def run_motion(cfg: MotionArgs) -> int:
     from tasa_data.policies.configuration_tasa_motion import TasaMotionConfig
     from tasa_data.policies.training import TrainingError, train_motion
 
+    _check_push(cfg)
     opts = _run_options(cfg, cfg.epochs, cfg.batch_size, cfg.lr)
     if cfg.variant != "rt_only" and not cfg.selftouch.path and not cfg.resume:
         raise CliError(f"--variant={cfg.variant} needs --selftouch.path=<tasa-train selftouch run>/pretrained_model")
@@ -198,6 +223,7 @@ def run_motion(cfg: MotionArgs) -> int:
         _report(train_motion(opts, config))
     except (TrainingError, ValueError, FileNotFoundError) as e:
         raise CliError(str(e)) from None
+    _push(cfg)
     return 0
 
 
