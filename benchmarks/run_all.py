@@ -13,6 +13,16 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
+def _reliability_rows() -> list[dict]:
+    """The latest fuzz, crash-trial and soak figures (make fuzz / crash-trials / soak), if any were run."""
+    sys.path.insert(0, str(HERE.parent))
+    try:
+        from reliability.summary import reliability_rows
+    except ImportError:
+        return []
+    return list(reliability_rows())
+
+
 def main() -> int:
     only = sys.argv[1:]
     scripts = sorted(HERE.glob("bench_*.py"))
@@ -30,6 +40,7 @@ def main() -> int:
             if rc != 0:
                 failed.append(script.name)
         rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
+    rows += _reliability_rows()
     print("\n" + "=" * 100 + "\nSUMMARY (all figures measured in this run)\n" + "=" * 100)
     for r in rows:
         v = r["value"]

@@ -110,7 +110,7 @@ def run_main[T](
     try:
         try:
             cfg = parse_config(config_class, argv, prog, dict_fields)
-        except (ValueError, TypeError, DraccusException) as e:  # bad flags, config __post_init__ checks
+        except (ValueError, TypeError, AttributeError, DraccusException) as e:  # bad flags or config file
             raise CliError(_root_message(e)) from e
         setup_logging(getattr(cfg, "log_level", "INFO"))
         rc = main(cfg)

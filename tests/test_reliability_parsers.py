@@ -136,7 +136,6 @@ def test_clamp_pwm_stays_within_its_cap_and_nan_is_zero(value, cap):
         assert v == 0
 
 
-@pytest.mark.xfail(strict=True, reason="bug: clamp_pwm(inf) raises OverflowError (round(inf)); see reliability report")
 def test_clamp_pwm_of_infinity_is_the_cap():
     assert proto.clamp_pwm(math.inf, 300) == 300
     assert proto.clamp_pwm(-math.inf, 300) == -300
@@ -246,7 +245,6 @@ def test_sidecar_target_never_lets_an_unexpected_error_out_on_utf8_input(data):
         pass
 
 
-@pytest.mark.xfail(strict=True, reason="bug: read_episodes raises UnicodeDecodeError, not SidecarError (fuzz)")
 def test_sidecar_with_invalid_utf8_is_a_sidecar_error(tmp_path):
     path = sidecar.episodes_path(tmp_path)
     path.parent.mkdir(parents=True)
@@ -255,7 +253,6 @@ def test_sidecar_with_invalid_utf8_is_a_sidecar_error(tmp_path):
         sidecar.read_episodes(tmp_path)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: read_dataset_info raises UnicodeDecodeError, not SidecarError (fuzz)")
 def test_dataset_info_with_invalid_utf8_is_a_sidecar_error(tmp_path):
     path = tmp_path / sidecar.DATASET_FILE
     path.parent.mkdir(parents=True)
@@ -264,7 +261,6 @@ def test_dataset_info_with_invalid_utf8_is_a_sidecar_error(tmp_path):
         sidecar.read_dataset_info(tmp_path)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: parse_episodes accepts NaN in condition/sync/extra; to_json then fails")
 def test_sidecar_record_with_nan_is_refused_when_read():
     line = '{"episode_index":0,"task":"pencil","condition":{"diameter":NaN}}'
     with pytest.raises(sidecar.SidecarError):
@@ -298,14 +294,12 @@ def _record_main(tmp_path, text: str, *flags: str) -> int:
     return main([f"--config_path={path}", *flags])
 
 
-@pytest.mark.xfail(strict=True, reason="bug: a config file that is not a mapping escapes run_main as AttributeError")
 @pytest.mark.parametrize("text", ["- 1\n- 2\n", "just a string\n"])
 def test_rig_config_that_is_not_a_mapping_exits_with_a_one_line_error(tmp_path, text, capsys):
     assert _record_main(tmp_path, text) == 2
     assert "error:" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(strict=True, reason="bug: --episode_s inf raises OverflowError in record_cli._plan (fuzz)")
 def test_infinite_episode_length_exits_with_a_one_line_error(tmp_path, capsys):
     assert _record_main(tmp_path, "rig: fake\n", "--episode_s=inf", f"--root={tmp_path / 'data'}") == 2
 

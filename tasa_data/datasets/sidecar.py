@@ -91,6 +91,17 @@ class EpisodeRecord:
         return rec.validate()
 
 
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not allowed (JSON numbers must be finite)")
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise SidecarError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}): the file is damaged") from None
+
+
 def episodes_path(root: str | Path) -> Path:
     return Path(root) / EPISODES_FILE
 
@@ -105,8 +116,8 @@ def parse_episodes(text: str, source: str = "sidecar") -> list[EpisodeRecord]:
         if len(line) > MAX_LINE_BYTES:
             raise SidecarError(f"{source} line {n}: record larger than {MAX_LINE_BYTES} bytes")
         try:
-            obj = json.loads(line)
-        except (json.JSONDecodeError, RecursionError) as e:
+            obj = json.loads(line, parse_constant=_reject_constant)
+        except (json.JSONDecodeError, RecursionError, ValueError) as e:
             raise SidecarError(f"{source} line {n}: not valid JSON ({e})") from None
         try:
             rec = EpisodeRecord.from_obj(obj)
@@ -124,7 +135,7 @@ def read_episodes(root: str | Path) -> list[EpisodeRecord]:
     path = episodes_path(root)
     if not path.exists():
         return []
-    return parse_episodes(path.read_text(encoding="utf-8"), source=str(path))
+    return parse_episodes(_read_text(path), source=str(path))
 
 
 def _fsync_dir(path: Path) -> None:
@@ -182,8 +193,8 @@ def read_dataset_info(root: str | Path) -> dict[str, Any]:
     if not path.exists():
         return {}
     try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
+        obj = json.loads(_read_text(path), parse_constant=_reject_constant)
+    except (json.JSONDecodeError, ValueError) as e:
         raise SidecarError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(obj, dict):
         raise SidecarError(f"{path}: must hold a JSON object")

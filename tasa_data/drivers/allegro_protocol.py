@@ -129,8 +129,10 @@ def clamp_pwm(value: float, cap: float) -> int:
     """Round a PWM command and clip it to +-cap; NaN becomes 0 (never a random torque)."""
     if value != value:  # NaN
         return 0
-    v = round(value)
     c = int(cap)
+    if value in (float("inf"), float("-inf")):
+        return c if value > 0 else -c
+    v = round(value)
     return -c if v < -c else c if v > c else v
 
 

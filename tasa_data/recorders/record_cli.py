@@ -12,6 +12,7 @@ durable as soon as it is saved; a crash loses at most the episode in progress.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,6 +98,8 @@ def _plan(cfg: RecordConfig):
     if cfg.fps <= 0:
         raise CliError(f"--fps must be positive, got {cfg.fps}")
     seconds = cfg.episode_s if cfg.episode_s is not None else task.episode_steps / cfg.fps
+    if not math.isfinite(seconds) or seconds <= 0 or not math.isfinite(cfg.fps):
+        raise CliError(f"--episode_s must be a positive number of seconds, got {cfg.episode_s}")
     frames = round(seconds * cfg.fps)
     if frames < 1:
         raise CliError(f"--episode_s {cfg.episode_s} gives no frame at {cfg.fps} Hz")
