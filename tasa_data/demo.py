@@ -40,10 +40,11 @@ class DemoPlan:
     record_episode_s: float = 6.0
     self_touch_episodes: int = 60
     self_touch_steps: int = 400
-    pencil_demos_per_condition: int = 4
+    pencil_demos_per_condition: int = 6
     pencil_steps: int = 150
     selftouch_epochs: int = 150
-    motion_epochs: int = 150
+    motion_epochs: int = 300
+    motion_batch: int = 8
     trials: int = 3
     results: dict[str, object] = field(default_factory=dict)
 
@@ -92,6 +93,7 @@ def record(plan: DemoPlan) -> None:
             f"--episode_s={plan.record_episode_s}",
             "--headless=true",
             "--baseline_s=0.5",
+            "--label_outcomes=true",
             f"--root={plan.path('data', name)}",
             "--log_level=WARNING",
         ] + [f"--condition.{k}={v}" for k, v in condition.items()]
@@ -170,6 +172,7 @@ def train(plan: DemoPlan) -> None:
             f"--output_dir={runs / name}",
             f"--variant={variant}",
             f"--epochs={plan.motion_epochs}",
+            f"--batch_size={plan.motion_batch}",
             "--dataset.val_split=none",
             *common,
         ]

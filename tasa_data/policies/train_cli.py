@@ -25,6 +25,8 @@ class DatasetArgs:
     train_split: str = "train"
     # Episodes for periodic validation ("none" disables it).
     val_split: str = "test"
+    # Leave out episodes whose sidecar outcome is "failure" (failed demonstrations teach the wrong motion).
+    skip_failed: bool = True
 
 
 @dataclass
@@ -131,6 +133,7 @@ def _run_options(cfg: CommonArgs, epochs: int, batch_size: int, lr: float, steps
         steps_per_call=steps_per_call,
         train_split=_split(cfg.dataset.train_split),
         val_split=_split(cfg.dataset.val_split),
+        exclude_outcomes=("failure",) if cfg.dataset.skip_failed else (),
     )
 
 

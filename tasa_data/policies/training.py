@@ -51,6 +51,7 @@ class RunOptions:
     steps_per_call: int = 25
     train_split: str | None = "train"
     val_split: str | None = "test"
+    exclude_outcomes: tuple[str, ...] = ()  # sidecar outcomes left out of training and validation
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -80,13 +81,23 @@ def prepare_output(opts: RunOptions) -> Path | None:
 
 def load_splits(opts: RunOptions) -> tuple[EpisodeArrays, EpisodeArrays | None, float]:
     t0 = time.perf_counter()
-    train = load_episodes(opts.dataset_root, split=opts.train_split)
+    keep = None
+    if opts.exclude_outcomes:
+        from tasa_data.datasets import sidecar
+
+        records = sidecar.read_episodes(opts.dataset_root)
+        if records:
+            keep = [r.episode_index for r in records if r.outcome not in opts.exclude_outcomes]
+            left_out = len(records) - len(keep)
+            if left_out:
+                log.info("leaving out %d episodes with outcome %s", left_out, "/".join(opts.exclude_outcomes))
+    train = load_episodes(opts.dataset_root, split=opts.train_split, episodes=keep)
     if train.num_frames == 0:
         raise TrainingError(f"{opts.dataset_root} has no {opts.train_split!r} episodes to train on")
     val = None
     if opts.val_split:
         try:
-            val = load_episodes(opts.dataset_root, split=opts.val_split)
+            val = load_episodes(opts.dataset_root, split=opts.val_split, episodes=keep)
         except ValueError:
             val = None
         if val is not None and val.num_frames == 0:
