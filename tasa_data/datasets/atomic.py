@@ -38,12 +38,12 @@ from tasa_data.hand import DEFAULT_PROFILE, PROFILES, HandProfile
 
 log = logging.getLogger(__name__)
 
-# The recorder's writer keeps these in meta/tasa/ (tasa_data.datasets.writer); names repeated here so that this
-# module does not import the writer. Pending journal entries mean an episode awaits `tasa-dataset repair`.
-WRITER_LOCK = sidecar.SIDECAR_DIR / "writer.lock"
-WRITER_JOURNAL = sidecar.SIDECAR_DIR / "journal"
-GROUND_TRUTH = sidecar.SIDECAR_DIR / "ground_truth"
-QUARANTINE = sidecar.SIDECAR_DIR / "quarantine"
+# The recorder's writer keeps these in meta/tasa/ (named once in sidecar.py). Pending journal entries mean an
+# episode awaits `tasa-dataset repair`.
+WRITER_LOCK = sidecar.WRITER_LOCK_FILE
+WRITER_JOURNAL = sidecar.JOURNAL_DIR
+GROUND_TRUTH = sidecar.GROUND_TRUTH_DIR
+QUARANTINE = sidecar.QUARANTINE_DIR
 
 STAGING_SUFFIX = ".tasa-staging"
 BACKUP_SUFFIX = ".tasa-backup"
@@ -250,17 +250,6 @@ def _read_journal(root: Path) -> dict[str, Any] | None:
         return {}  # torn journal: the edit never got past its start
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _rmtree(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path)
@@ -311,7 +300,7 @@ def recover(root: str | Path) -> list[str]:
     if _is_dataset(root):
         done.extend(_clean_sidecar_temp(root))
     if done:
-        _fsync_dir(root.parent)
+        sidecar.fsync_dir(root.parent)
     for line in done:
         log.warning("%s: %s", root, line)
     return done
@@ -442,7 +431,7 @@ def _replace_locked(
             os.rename(staging, root)
             os.rename(backup, staging)
             _step("swapped")
-        _fsync_dir(root.parent)
+        sidecar.fsync_dir(root.parent)
         _rmtree(staging)  # now holds the old content
         _step("cleaned")
     except BaseException:
@@ -475,7 +464,7 @@ def create_dataset(
         verify(staging, expect)
         _step("verified")
         os.rename(staging, out)
-        _fsync_dir(out.parent)
+        sidecar.fsync_dir(out.parent)
         _step("renamed")
     except BaseException:
         if staging.exists():

@@ -20,6 +20,11 @@ from tasa_data.datasets.tasks import OUTCOMES, SPLITS
 SIDECAR_DIR = Path("meta") / "tasa"
 EPISODES_FILE = SIDECAR_DIR / "episodes.jsonl"
 DATASET_FILE = SIDECAR_DIR / "dataset.json"
+# The durable writer's files beside the sidecar (one list, shared by the writer and the dataset editors).
+WRITER_LOCK_FILE = SIDECAR_DIR / "writer.lock"
+JOURNAL_DIR = SIDECAR_DIR / "journal"
+GROUND_TRUTH_DIR = SIDECAR_DIR / "ground_truth"
+QUARANTINE_DIR = SIDECAR_DIR / "quarantine"
 FORMAT_VERSION = 1
 RIGS = ("real", "sim", "fake", "import")
 MAX_LINE_BYTES = 4 * 1024 * 1024
@@ -138,7 +143,8 @@ def read_episodes(root: str | Path) -> list[EpisodeRecord]:
     return parse_episodes(_read_text(path), source=str(path))
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory so a rename or new file in it survives a power cut (best effort)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -161,7 +167,7 @@ def append_episode(root: str | Path, record: EpisodeRecord) -> None:
         f.write(record.to_json() + "\n")
         f.flush()
         os.fsync(f.fileno())
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -173,7 +179,7 @@ def atomic_write_text(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 def write_episodes(root: str | Path, records: list[EpisodeRecord]) -> None:

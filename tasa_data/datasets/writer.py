@@ -39,16 +39,16 @@ from typing import Any
 import numpy as np
 
 from tasa_data.datasets import sidecar
-from tasa_data.datasets.sidecar import SIDECAR_DIR, EpisodeRecord
+from tasa_data.datasets.sidecar import EpisodeRecord
 from tasa_data.datasets.tasks import get_task
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
 log = logging.getLogger(__name__)
 
-JOURNAL_DIR = SIDECAR_DIR / "journal"
-GROUND_TRUTH_DIR = SIDECAR_DIR / "ground_truth"
-QUARANTINE_DIR = SIDECAR_DIR / "quarantine"
-LOCK_FILE = SIDECAR_DIR / "writer.lock"
+JOURNAL_DIR = sidecar.JOURNAL_DIR
+GROUND_TRUTH_DIR = sidecar.GROUND_TRUTH_DIR
+QUARANTINE_DIR = sidecar.QUARANTINE_DIR
+LOCK_FILE = sidecar.WRITER_LOCK_FILE
 TMP_PREFIX = ".tasa-tmp-"
 ROBOT_TYPE = "allegro_hand_v4"
 _JOURNAL_RE = re.compile(r"^episode_(\d{6,})\.npz$")
@@ -70,15 +70,6 @@ class DatasetBusyError(DatasetWriterError):
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def _tmp_path(path: Path) -> Path:
     return path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
 
@@ -88,7 +79,7 @@ def _publish(tmp: Path, path: Path) -> None:
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    sidecar.fsync_dir(path.parent)
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -564,7 +555,7 @@ def _finish_episode(root: Path, entry: JournalEntry, have_record: bool) -> None:
     path = _journal_path(root, entry.episode_index)
     with contextlib.suppress(FileNotFoundError):
         path.unlink()
-    _fsync_dir(path.parent)
+    sidecar.fsync_dir(path.parent)
 
 
 def _repair_locked(root: Path) -> RepairReport:
