@@ -279,6 +279,7 @@ def soak(args, log=print) -> dict:
                 f"{totals['saved']} saved, {sum(totals['injected'].values())} faults, lost {len(totals['lost'])}, "
                 f"RSS {_rss_mb():.0f} MB"
             )
+        recording_samples = len(monitor.samples)  # the final check loads the whole dataset: not recording
         from tasa_data.datasets.check import check_dataset
 
         report = check_dataset(root)
@@ -292,8 +293,10 @@ def soak(args, log=print) -> dict:
             import shutil
 
             shutil.rmtree(tmp)
-    rss = [s["rss_mb"] for s in monitor.samples]
-    cpu = [s["cpu_pct"] for s in monitor.samples[1:]] or [0.0]
+    # Memory and CPU figures cover the recording only (the closing dataset check is reported by rss_mb_end).
+    rec = monitor.samples[: locals().get("recording_samples") or len(monitor.samples)]
+    rss = [s["rss_mb"] for s in rec]
+    cpu = [s["cpu_pct"] for s in rec[1:]] or [0.0]
     half = len(rss) // 2
     offs = [x for x in totals["torque_off_s"] if x is not None]
     return {
@@ -319,6 +322,7 @@ def soak(args, log=print) -> dict:
         "max_abs_pwm": totals["max_abs_pwm"],
         "rss_mb_start": rss[0] if rss else None,
         "rss_mb_end": rss[-1] if rss else None,
+        "rss_mb_after_final_check": monitor.samples[-1]["rss_mb"] if monitor.samples else None,
         "rss_mb_max": max(rss) if rss else None,
         "rss_growth_mb_second_half": round(rss[-1] - rss[half], 1) if rss else None,
         "cpu_pct_mean": round(sum(cpu) / len(cpu), 1),
