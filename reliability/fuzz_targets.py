@@ -546,6 +546,9 @@ def rig_config_target(full_parse_every: int = 200) -> Target:
             return "rejected:CliError"
         except (ValueError, TypeError) as e:
             return f"rejected:{type(e).__name__}"
+        except AttributeError:
+            # draccus' decoder on a file of the wrong shape; tasa_data.cli.parse_config turns it into a CliError
+            return "rejected:AttributeError"
         return "accepted"
 
     yaml_tokens = (

@@ -95,7 +95,10 @@ def parse_config[T](config_class: type[T], argv: Sequence[str], prog: str, dict_
     import draccus
 
     args = fold_dict_args(normalise_argv(argv), dict_fields)
-    return draccus.parse(config_class=config_class, args=args, prog=prog)
+    try:
+        return draccus.parse(config_class=config_class, args=args, prog=prog)
+    except AttributeError as e:  # draccus' decoder meets a config file of the wrong shape (a list, a string)
+        raise CliError(f"the config does not have the shape of {config_class.__name__} ({e}): check the file") from e
 
 
 def run_main[T](

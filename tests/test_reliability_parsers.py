@@ -309,3 +309,19 @@ def test_yaml_python_tags_do_not_execute_anything(tmp_path, capsys):
     text = f"rig: !!python/object/apply:os.system ['touch {marker}']\n"
     assert _record_main(tmp_path, text, f"--root={tmp_path / 'data'}") == 2
     assert not marker.exists()
+
+
+def test_huge_episode_length_exits_with_a_one_line_error(tmp_path, capsys):
+    # Found by `make fuzz`: a finite episode_s whose frame count overflows (1e308 s x 10 Hz).
+    assert _record_main(tmp_path, "rig: fake\n", "--episode_s=1e308", f"--root={tmp_path / 'data'}") == 2
+    assert "frames per episode" in capsys.readouterr().err
+
+
+def test_parse_config_turns_a_misshapen_file_into_a_cli_error(tmp_path):
+    from tasa_data.cli import CliError, parse_config
+    from tasa_data.recorders.record_cli import RecordConfig
+
+    path = tmp_path / "rig.yaml"
+    path.write_text("- 1\n- 2\n")
+    with pytest.raises(CliError):
+        parse_config(RecordConfig, ["--config_path", str(path)], "tasa-record")

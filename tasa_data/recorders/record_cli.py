@@ -24,6 +24,8 @@ from tasa_data.hand import get_profile
 from tasa_data.recorders.rig import RIG_KINDS, Rig, RigConfig, RigError, StreamBounds
 
 log = logging.getLogger(__name__)
+# A day at 100 Hz: longer episodes are a typo, and the episode buffer is preallocated from this count.
+MAX_EPISODE_FRAMES = 24 * 3600 * 100
 
 
 @dataclass
@@ -100,6 +102,8 @@ def _plan(cfg: RecordConfig):
     seconds = cfg.episode_s if cfg.episode_s is not None else task.episode_steps / cfg.fps
     if not math.isfinite(seconds) or seconds <= 0 or not math.isfinite(cfg.fps):
         raise CliError(f"--episode_s must be a positive number of seconds, got {cfg.episode_s}")
+    if seconds * cfg.fps > MAX_EPISODE_FRAMES:
+        raise CliError(f"--episode_s {cfg.episode_s} at {cfg.fps} Hz is over {MAX_EPISODE_FRAMES} frames per episode")
     frames = round(seconds * cfg.fps)
     if frames < 1:
         raise CliError(f"--episode_s {cfg.episode_s} gives no frame at {cfg.fps} Hz")
