@@ -40,11 +40,10 @@ class DemoPlan:
     record_episode_s: float = 6.0
     self_touch_episodes: int = 60
     self_touch_steps: int = 400
-    pencil_demos_per_condition: int = 8
+    pencil_demos_per_condition: int = 4
     pencil_steps: int = 150
     selftouch_epochs: int = 150
-    motion_epochs: int = 300
-    motion_batch: int = 8
+    motion_epochs: int = 150
     trials: int = 3
     results: dict[str, object] = field(default_factory=dict)
 
@@ -172,11 +171,6 @@ def train(plan: DemoPlan) -> None:
             f"--output_dir={runs / name}",
             f"--variant={variant}",
             f"--epochs={plan.motion_epochs}",
-            f"--batch_size={plan.motion_batch}",
-            # Demo-sized data (a few dozen demonstrations): weight the command and add input noise so the
-            # closed loop drifts less (measured on simulated pencil data; the paper gives no such values).
-            "--action_loss_weight=10",
-            "--input_noise_std=0.2",
             "--dataset.val_split=none",
             *common,
         ]
