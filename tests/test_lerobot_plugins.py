@@ -159,9 +159,16 @@ class TestConnectedPair:
 
     def test_observation_tactile_is_baseline_subtracted(self, connected):
         _, robot, _ = connected
-        obs = robot.get_observation()
+        # The stream runs at 100 Hz: compare against the sample the observation was built from (no new frame
+        # may arrive between the two reads).
+        for _ in range(50):
+            before = robot.xela.latest()
+            obs = robot.get_observation()
+            after = robot.xela.latest()
+            if before.counter == after.counter:
+                break
         tactile = np.array([obs[n] for n in P.tactile_names])
-        raw = robot.xela.latest().raw.reshape(-1)
+        raw = after.raw.reshape(-1)
         np.testing.assert_allclose(tactile, raw - robot.xela.baseline.reshape(-1), rtol=0, atol=1e-3)
         assert np.median(raw) > 10_000  # raw uSkin counts sit near mid-scale...
         assert np.median(np.abs(tactile)) < 1_000  # ...the observation does not
