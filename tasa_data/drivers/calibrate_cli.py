@@ -21,7 +21,12 @@ import numpy as np
 from tasa_data.cli import CliError, run_main
 from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.leader_calibration import LeaderCalibration, calibrate
+from tasa_data.drivers.leader_calibration import (
+    LeaderCalibration,
+    LeaderCalibrationError,
+    average_leader_angles,
+    calibrate,
+)
 from tasa_data.hand import HandProfile, get_profile
 
 PROG = "tasa-calibrate"
@@ -98,22 +103,11 @@ def _wiggle(chain, hidden: LeaderCalibration, pose: np.ndarray, profile: HandPro
     chain.set_position_source(source)
 
 
-def _average_angles(leader: DynamixelLeader, seconds: float) -> np.ndarray:
-    deadline = time.monotonic() + max(seconds, 0.0)
-    give_up = deadline + 5.0
-    seen: dict[int, np.ndarray] = {}
-    while True:
-        leader.check()
-        s = leader.latest()
-        if s is not None:
-            seen[s.seq] = s.angles
-        now = time.monotonic()
-        if seen and now >= deadline:
-            break
-        if now > give_up:
-            raise CliError(f"no reading from the leader within 5 s: {leader.health()}")
-        time.sleep(0.005)
-    return np.mean(np.stack(list(seen.values())), axis=0)
+def _leader_angles(leader: DynamixelLeader, seconds: float) -> np.ndarray:
+    try:
+        return average_leader_angles(leader, seconds)
+    except LeaderCalibrationError as e:
+        raise CliError(str(e)) from None
 
 
 def _fmt(values_rad: np.ndarray) -> str:
@@ -153,7 +147,7 @@ def run(cfg: CalibrateConfig) -> int:
             input("Hold it there and press Enter (Ctrl-C aborts) ")
         except EOFError:
             raise CliError("stdin closed before Enter was pressed: nothing calibrated") from None
-        angles = _average_angles(leader, cfg.average_s)
+        angles = _leader_angles(leader, cfg.average_s)
         cal = calibrate(
             angles,
             pose,

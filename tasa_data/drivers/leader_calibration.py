@@ -14,10 +14,12 @@ import json
 import math
 import os
 import tempfile
+import time
 import uuid
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -231,3 +233,25 @@ def calibrate(
         offset_step=float(offset_step),
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
+
+
+def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -> np.ndarray:
+    """Mean leader angles (rad) over `seconds` of distinct samples (at least one), e.g. at the calibration pose.
+
+    `leader` is a connected DynamixelLeader (anything with check(), latest() and health()); raises
+    LeaderCalibrationError when no sample arrives within `timeout_s` after the window.
+    """
+    deadline = time.monotonic() + max(seconds, 0.0)
+    give_up = deadline + timeout_s
+    seen: dict[int, np.ndarray] = {}
+    while True:
+        leader.check()
+        s = leader.latest()
+        if s is not None:
+            seen[s.seq] = s.angles
+        now = time.monotonic()
+        if seen and now >= deadline:
+            return np.mean(np.stack(list(seen.values())), axis=0)
+        if now > give_up:
+            raise LeaderCalibrationError(f"no reading from the leader within {timeout_s:g} s: {leader.health()}")
+        time.sleep(0.005)

@@ -93,40 +93,8 @@ def _main(cfg: RolloutConfig) -> int:
         print(msg, flush=True)
 
     try:
-        if cfg.rig == "sim":
-            runner = SimTrialRunner(cfg.task, profile, cfg.sim_preset, steps)
-            summary = run_rollouts(
-                runner,
-                controller,
-                cfg.out,
-                cfg.task,
-                name,
-                conditions,
-                cfg.trials,
-                cfg.seed,
-                cfg.policy.path,
-                controller.variant,
-                profile,
-                progress=progress,
-            )
-        elif cfg.rig == "real":
-            summary = _run_real(cfg, controller, conditions, name, profile, steps, progress, RigTrialRunner)
-        else:
-            raise CliError(f"--rig={cfg.rig!r}: choose sim or real")
-    except RolloutError as e:
-        raise CliError(str(e)) from None
-    print(f"{name}: {summary.successes}/{summary.trials} successes; {len(summary.episodes)} episodes in {summary.root}")
-    return 0
 
-
-def _run_real(cfg, controller, conditions, name, profile, steps, progress, runner_cls):
-    from tasa_data.evaluation.rollout import run_rollouts
-    from tasa_data.recorders.rig import Rig, RigError
-
-    try:
-        with Rig(cfg.devices, profile=profile, task=cfg.task, condition=conditions[0], seed=cfg.seed) as rig:
-            rig.wait_ready()
-            runner = runner_cls(rig, cfg.task, profile, steps)
+        def roll(runner):
             return run_rollouts(
                 runner,
                 controller,
@@ -141,6 +109,27 @@ def _run_real(cfg, controller, conditions, name, profile, steps, progress, runne
                 profile,
                 progress=progress,
             )
+
+        if cfg.rig == "sim":
+            summary = roll(SimTrialRunner(cfg.task, profile, cfg.sim_preset, steps))
+        elif cfg.rig == "real":
+            summary = _run_real(cfg, profile, steps, conditions, roll, RigTrialRunner)
+        else:
+            raise CliError(f"--rig={cfg.rig!r}: choose sim or real")
+    except RolloutError as e:
+        raise CliError(str(e)) from None
+    print(f"{name}: {summary.successes}/{summary.trials} successes; {len(summary.episodes)} episodes in {summary.root}")
+    return 0
+
+
+def _run_real(cfg, profile, steps, conditions, roll, runner_cls):
+    """Connect the real rig for the whole run; `roll(runner)` does the trials."""
+    from tasa_data.recorders.rig import Rig, RigError
+
+    try:
+        with Rig(cfg.devices, profile=profile, task=cfg.task, condition=conditions[0], seed=cfg.seed) as rig:
+            rig.wait_ready()
+            return roll(runner_cls(rig, cfg.task, profile, steps))
     except RigError as e:
         raise CliError(str(e)) from None
 

@@ -23,6 +23,8 @@ from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from tasa_data.drivers.errors import DriverError
+from tasa_data.drivers.leader_calibration import LeaderCalibrationError
+from tasa_data.drivers.leader_calibration import average_leader_angles as _average_leader_angles
 from tasa_data.hand import HandProfile, get_profile
 from tasa_data.lerobot_devices.config_tasa_leader import TasaLeaderConfig
 from tasa_data.lerobot_devices.exit_guard import disconnect_at_exit
@@ -40,21 +42,11 @@ class LeaderTeleopError(DriverError):
 
 
 def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -> np.ndarray:
-    """Mean leader angles (rad) over `seconds` of distinct samples (at least one)."""
-    deadline = time.monotonic() + max(seconds, 0.0)
-    give_up = deadline + timeout_s
-    seen: dict[int, np.ndarray] = {}
-    while True:
-        leader.check()
-        s = leader.latest()
-        if s is not None:
-            seen[s.seq] = s.angles
-        now = time.monotonic()
-        if seen and now >= deadline:
-            return np.mean(np.stack(list(seen.values())), axis=0)
-        if now > give_up:
-            raise LeaderTeleopError(f"no reading from the leader within {timeout_s:g} s: {leader.health()}")
-        time.sleep(0.005)
+    """Mean leader angles over `seconds` (the toolkit's calibration helper, with this adapter's error type)."""
+    try:
+        return _average_leader_angles(leader, seconds, timeout_s)
+    except LeaderCalibrationError as e:
+        raise LeaderTeleopError(str(e)) from None
 
 
 def calibration_dialogue(

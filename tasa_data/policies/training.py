@@ -105,6 +105,43 @@ def load_splits(opts: RunOptions) -> tuple[EpisodeArrays, EpisodeArrays | None, 
     return train, val, time.perf_counter() - t0
 
 
+def start_run(opts: RunOptions) -> tuple[torch.device, Path | None, EpisodeArrays, EpisodeArrays | None, float]:
+    """Device, threads, the output folder (and the checkpoint to resume from), the splits and their load time."""
+    device = resolve_device(opts.device)
+    if opts.threads > 0:
+        torch.set_num_threads(opts.threads)
+    resume_from = prepare_output(opts)
+    train, val, load_s = load_splits(opts)
+    log.info(
+        "loaded %d train / %d test episodes (%d / %d frames) in %.2f s",
+        train.num_episodes,
+        0 if val is None else val.num_episodes,
+        train.num_frames,
+        0 if val is None else val.num_frames,
+        load_s,
+    )
+    return device, resume_from, train, val, load_s
+
+
+def build_or_resume(
+    policy_cls: type, config: Any, train: EpisodeArrays, resume_from: Path | None, seed: int, device: torch.device
+) -> tuple[Any, Any, dict]:
+    """A new policy scaled from the train split, or the one saved in `resume_from`; on `device`."""
+    if resume_from is not None:
+        policy = policy_cls.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
+        config = policy.config
+        stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
+    else:
+        config.device = device.type
+        config.input_features, config.output_features = policy_features(train)
+        stats = dataset_stats(train)
+        torch.manual_seed(seed)
+        policy = policy_cls(config, dataset_stats=stats)
+    config.device = device.type
+    policy.to(device)
+    return policy, config, stats
+
+
 def dataset_stats(arrays: EpisodeArrays) -> dict[str, dict[str, np.ndarray]]:
     """min/max (and mean/std) per feature of the training split: what the processors and buffers use."""
     return {
@@ -184,27 +221,8 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
     from tasa_data.policies.processor_tasa_selftouch import make_tasa_selftouch_pre_post_processors
 
-    device = resolve_device(opts.device)
-    if opts.threads > 0:
-        torch.set_num_threads(opts.threads)
-    resume_from = prepare_output(opts)
-    train, val, load_s = load_splits(opts)
-    log.info(
-        "loaded %d train / %d test frames in %.2f s", train.num_frames, 0 if val is None else val.num_frames, load_s
-    )
-
-    if resume_from is not None:
-        policy = TasaSelftouchPolicy.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
-        config = policy.config
-        stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
-    else:
-        config.device = device.type
-        config.input_features, config.output_features = policy_features(train)
-        stats = dataset_stats(train)
-        torch.manual_seed(opts.seed)
-        policy = TasaSelftouchPolicy(config, dataset_stats=stats)
-    config.device = device.type
-    policy.to(device)
+    device, resume_from, train, val, load_s = start_run(opts)
+    policy, config, stats = build_or_resume(TasaSelftouchPolicy, config, train, resume_from, opts.seed, device)
     pre, post = make_tasa_selftouch_pre_post_processors(config, dataset_stats=stats)
 
     X, Y = selftouch_tensors(train, stats, config.pairing, config.aux_target, device)
@@ -384,28 +402,8 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
     from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
     from tasa_data.policies.processor_tasa_motion import make_tasa_motion_pre_post_processors
 
-    device = resolve_device(opts.device)
-    if opts.threads > 0:
-        torch.set_num_threads(opts.threads)
-    resume_from = prepare_output(opts)
-    train, val, load_s = load_splits(opts)
-    log.info(
-        "loaded %d train / %d test episodes in %.2f s",
-        train.num_episodes,
-        0 if val is None else val.num_episodes,
-        load_s,
-    )
-    if resume_from is not None:
-        policy = TasaMotionPolicy.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
-        config = policy.config
-        stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
-    else:
-        config.input_features, config.output_features = policy_features(train)
-        stats = dataset_stats(train)
-        torch.manual_seed(opts.seed)
-        policy = TasaMotionPolicy(config, dataset_stats=stats)
-    config.device = device.type
-    policy.to(device)
+    device, resume_from, train, val, load_s = start_run(opts)
+    policy, config, stats = build_or_resume(TasaMotionPolicy, config, train, resume_from, opts.seed, device)
     pre, post = make_tasa_motion_pre_post_processors(config, dataset_stats=stats)
     frozen_before = None
     if policy.selftouch is not None:
