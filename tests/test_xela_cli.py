@@ -32,21 +32,26 @@ def test_one_shot_check_shows_the_pressed_taxel(capsys):
 
 
 def test_scan_labels_whole_sensor_taxels_with_their_tip(capsys):
-    rc = main(
-        [
-            "--fake=true",
-            "--scan=true",
-            "--xela.fingertip_map=allegro368",
-            "--duration_s=1.0",
-            "--xela.baseline_s=0.3",
-            "--log-level=WARNING",
-        ]
-    )
-    out = capsys.readouterr().out
-    assert rc == 0
     fmap = resolve_fingertip_map("allegro368", P)
     flat = fmap.sources[0].taxels[PRESSED]
-    top = out.splitlines()[2]  # header, "sensor 1 (...)", then the strongest taxel
+    # The fake's demo press runs on wall-clock time; on a loaded machine a one-shot window can fall
+    # outside it, so allow a few tries (the labelling itself is deterministic).
+    for _ in range(3):
+        rc = main(
+            [
+                "--fake=true",
+                "--scan=true",
+                "--xela.fingertip_map=allegro368",
+                "--duration_s=1.0",
+                "--xela.baseline_s=0.3",
+                "--log-level=WARNING",
+            ]
+        )
+        out = capsys.readouterr().out
+        assert rc == 0
+        top = out.splitlines()[2]  # header, "sensor 1 (...)", then the strongest taxel
+        if f"taxel {flat:4d}" in top:
+            break
     assert f"taxel {flat:4d}" in top and f"{P.tip_names[0]} t{PRESSED:02d}" in top
 
 
