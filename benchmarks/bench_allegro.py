@@ -2,41 +2,41 @@
 
 Latency is the driver's own figure: `time.monotonic_ns()` in the `allegro-pd` thread right after `bus.recv()`
 returned the 4th finger frame, to right after the 4th SET_TORQUE `bus.send()` returned. The delay before that
-(the bus's receive timestamp `msg.timestamp` to the reader waking) is reported separately as rx delay.
-The simulated hand runs in the same process (a python-can virtual bus), so it competes for the GIL too.
+(the hand's send timestamp `msg.timestamp` to the loop waking) is reported separately as rx delay.
 
-Phases, each with a fresh hand and driver on its own channel:
-  idle          no load
-  loaded        a thread runs a numpy busy loop (small arrays: Python-bound, holds the GIL, as the recorder)
-  loaded_gil5ms the same with Python's default 5 ms GIL switch interval (gil_switch_interval_s=None)
-                instead of the driver's default 0.1 ms
-  external      loaded, but the simulated hand runs in its own process behind a Unix datagram socket (a small
-                `can.BusABC` below), as a real hand sits behind the kernel: only the PD thread and the load
-                share the driver's GIL. This is the figure to hold against the 333 Hz / p99 < 1 ms goal.
+Phases, each with a fresh hand and driver (SCHED_FIFO for the PD thread where permitted):
+  external_process  the headline: the simulated hand in its own process behind the CAN link
+                    (`tasa_data.drivers.fake.can_link`), as a real hand sits behind the kernel; the driver with
+                    its PD loop in its own process (pd_isolation="process"); a numpy busy thread in the caller
+                    as the recorder's load. A probe process measures the machine's scheduling floor meanwhile.
+  external_process_nort  the same without SCHED_FIFO (a rig user without CAP_SYS_NICE)
+  external_thread   the same hand, the PD loop as a thread of the loaded caller (pd_isolation="thread")
+  idle / loaded     the hand on an in-process virtual bus, no load / the busy thread (GIL switch 0.1 ms)
+  loaded_gil5ms     the same with Python's default 5 ms GIL switch interval (gil_switch_interval_s=None)
 and a micro-benchmark of one cycle's arithmetic, plain Python floats vs numpy on 16 values.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing as mp
-import socket
-import struct
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import parse_args, report
+from _common import HostFloor, parse_args, report
 
-from tasa_data.drivers.allegro import AllegroConfig, AllegroHand
+from tasa_data.drivers.allegro import AllegroConfig
+from tasa_data.drivers.allegro_process import make_allegro_hand
 from tasa_data.drivers.fake.allegro import SimulatedAllegro
+from tasa_data.drivers.fake.can_link import INTERFACE, CanLinkBus, link_pair
 from tasa_data.hand import DEFAULT_PROFILE
 
 GIL = AllegroConfig.gil_switch_interval_s  # the driver's default
@@ -52,89 +52,53 @@ def _cpu_load(stop: threading.Event, counter: list[int]) -> None:
         counter[0] += 1
 
 
-class _DatagramBus(can.BusABC):
-    """A point-to-point CAN link over a connected Unix datagram socket (benchmark only)."""
-
-    _FRAME = struct.Struct("<IBB8sd")  # id, flags, dlc, data, sender's time.time()
-
-    def __init__(self, sock: socket.socket, **kwargs: object) -> None:
-        super().__init__(channel="datagram", **kwargs)
-        self._sock = sock
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        flags = int(msg.is_remote_frame) | int(msg.is_error_frame) << 1
-        self._sock.send(self._FRAME.pack(msg.arbitration_id, flags, msg.dlc, bytes(msg.data), time.time()))
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        self._sock.settimeout(timeout)
-        try:
-            raw = self._sock.recv(self._FRAME.size)
-        except (TimeoutError, BlockingIOError):  # timeout 0 makes the socket non-blocking
-            return None, False
-        aid, flags, dlc, data, ts = self._FRAME.unpack(raw)
-        remote, error = bool(flags & 1), bool(flags & 2)
-        msg = can.Message(
-            timestamp=ts,
-            arbitration_id=aid,
-            is_extended_id=False,
-            is_remote_frame=remote,
-            is_error_frame=error,
-            dlc=dlc,
-            data=None if remote else data[:dlc],
-        )
-        return msg, False
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self._sock.close()
-
-
-def _datagram_socket(own: str, peer: str | None) -> socket.socket:
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(own)
-    if peer is not None:
-        sock.connect(peer)
-    return sock
-
-
-def _external_hand(own: str, peer: str, ready, stop) -> None:
-    """Child process: a SimulatedAllegro behind the datagram socket until `stop` is set."""
-    bus = _DatagramBus(_datagram_socket(own, peer))
-    with SimulatedAllegro("datagram", bus=bus):
+def _external_hand(own: str, peer: str, ready, stop, stats_q) -> None:
+    """Child process: a SimulatedAllegro listening on the CAN link until `stop` is set; returns its stream stats."""
+    bus = CanLinkBus(own)
+    with SimulatedAllegro("link", bus=bus) as sim:
         ready.set()
         stop.wait()
+        stats = sim.stream_stats()
+    stats["link_frames_dropped"] = bus.frames_dropped
     bus.shutdown()
+    stats_q.put(stats)
 
 
-def _phase(name: str, seconds: float, load: bool, gil: float | None, external: bool = False) -> dict:
+def _phase(
+    name: str, seconds: float, load: bool, gil: float | None, external: str | None = None, rt: bool = True
+) -> dict:
     channel = f"bench-allegro-{name}-{time.monotonic_ns()}"
     stop = threading.Event()
     loops = [0]
     loader = threading.Thread(target=_cpu_load, args=(stop, loops), name="bench-cpu-load", daemon=True)
     cfg = AllegroConfig(
-        interface="virtual", channel=channel, watchdog_s=1.0, stale_target_s=3600.0, gil_switch_interval_s=gil
+        interface="virtual",
+        channel=channel,
+        watchdog_s=1.0,
+        stale_target_s=3600.0,
+        gil_switch_interval_s=gil,
+        realtime_priority=AllegroConfig.realtime_priority if rt else 0,
     )
+    stats_q = None
     with contextlib.ExitStack() as stack:
-        if external:
-            tmp = stack.enter_context(tempfile.TemporaryDirectory())
-            mine, theirs = f"{tmp}/driver.sock", f"{tmp}/hand.sock"
-            sock = _datagram_socket(mine, None)
-            bus = _DatagramBus(sock)
-            stack.callback(bus.shutdown)  # last: after the child has stopped sending
+        if external is not None:
+            tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="tasa-bench-"))
+            mine, theirs = link_pair(tmp)
             ctx = mp.get_context("spawn")
-            ready, child_stop = ctx.Event(), ctx.Event()
-            child = ctx.Process(target=_external_hand, args=(theirs, mine, ready, child_stop), daemon=True)
+            ready, child_stop, stats_q = ctx.Event(), ctx.Event(), ctx.Queue()
+            child = ctx.Process(target=_external_hand, args=(theirs, mine, ready, child_stop, stats_q), daemon=True)
             child.start()
             stack.callback(child.join, 5.0)
             stack.callback(child_stop.set)
             if not ready.wait(30.0):
                 raise RuntimeError("the external simulated hand did not start")
-            sock.connect(theirs)
+            cfg = dataclasses.replace(
+                cfg, interface=INTERFACE, channel=mine, bus_kwargs={"peer": theirs}, pd_isolation=external
+            )
             sim = None
         else:
             sim = stack.enter_context(SimulatedAllegro(channel))
-            bus = None
-        hand = stack.enter_context(AllegroHand(cfg, bus=bus))
+        hand = stack.enter_context(make_allegro_hand(cfg))
         home = DEFAULT_PROFILE.home_pose_all
         if load:
             loader.start()
@@ -147,10 +111,12 @@ def _phase(name: str, seconds: float, load: bool, gil: float | None, external: b
             time.sleep(0.01)
         elapsed = time.monotonic() - t0
         h = hand.health()
-        stats = sim.stream_stats() if sim is not None else {"late_periods": -1, "rate_hz": float("nan")}
+        stats = sim.stream_stats() if sim is not None else None
         stop.set()
         if load:
             loader.join()
+    if stats is None:
+        stats = stats_q.get(timeout=10.0)
     return {
         "cycles_per_s": (h["cycles"] - c0) / elapsed,
         "p50": h["latency_us_p50"],
@@ -158,8 +124,10 @@ def _phase(name: str, seconds: float, load: bool, gil: float | None, external: b
         "max": h["latency_us_max"],
         "rx_p99": h["rx_delay_us_p99"],
         "sim_late": stats["late_periods"],
+        "sim_late_sets": stats["late_sets"],
         "sim_rate": stats["rate_hz"],
         "incomplete": h["incomplete_cycles"],
+        "realtime": bool(h.get("realtime")),
         "load_loops_per_s": loops[0] / elapsed,
     }
 
@@ -208,29 +176,44 @@ def main() -> int:
     idle = _phase("idle", seconds / 2, load=False, gil=GIL)
     loaded = _phase("loaded", seconds, load=True, gil=GIL)
     loaded5 = _phase("loaded_gil5ms", seconds / 2, load=True, gil=None)
-    ext = _phase("external", seconds, load=True, gil=GIL, external=True)
+    ext_thread = _phase("external_thread", seconds, load=True, gil=GIL, external="thread")
+    ext_nort = _phase("external_process_nort", seconds / 2, load=True, gil=GIL, external="process", rt=False)
+    with HostFloor() as floor:
+        ext = _phase("external_process", seconds, load=True, gil=GIL, external="process")
+    host = floor.result()
     t_py, t_np = _micro(2_000 if args.quick else 20_000)
     goal_lat = "goal p99 < 1000 us"
     figures = [
-        ("cycles/s (loaded, external hand)", ext["cycles_per_s"], "Hz", "goal 333 sustained"),
-        ("latency p50 (loaded, external hand)", ext["p50"], "us", ""),
-        ("latency p99 (loaded, external hand)", ext["p99"], "us", goal_lat),
-        ("latency max (loaded, external hand)", ext["max"], "us", ""),
-        ("rx delay p99 (loaded, external hand)", ext["rx_p99"], "us", "send -> reader"),
-        ("incomplete cycles (loaded, external hand)", ext["incomplete"], "cycles", "0"),
+        ("cycles/s (loaded, PD process)", ext["cycles_per_s"], "Hz", "goal 333 sustained"),
+        ("latency p50 (loaded, PD process)", ext["p50"], "us", ""),
+        ("latency p99 (loaded, PD process)", ext["p99"], "us", goal_lat),
+        ("latency max (loaded, PD process)", ext["max"], "us", ""),
+        ("rx delay p99 (loaded, PD process)", ext["rx_p99"], "us", "hand send -> PD loop"),
+        ("incomplete cycles (loaded, PD process)", ext["incomplete"], "cycles", "0"),
+        ("hand sets sent late (loaded, PD process)", ext["sim_late_sets"], "sets", "simulated hand caught up"),
+        ("hand periods skipped (loaded, PD process)", ext["sim_late"], "periods", "backlog over 32 sets"),
+        ("SCHED_FIFO applied (PD process)", int(ext["realtime"]), "bool", "needs root or CAP_SYS_NICE"),
+        ("host floor: 1 ms sleep lateness p99", host["p99_ms"], "ms", "idle probe process, same phase"),
+        ("host floor: lateness max", host["max_ms"], "ms", ""),
+        ("host floor: time in stalls > 2 ms", host["stalled_pct"], "%", "VM paused by the host"),
+        ("cycles/s (loaded, PD process, no SCHED_FIFO)", ext_nort["cycles_per_s"], "Hz", ""),
+        ("latency p99 (loaded, PD process, no SCHED_FIFO)", ext_nort["p99"], "us", goal_lat),
+        ("latency max (loaded, PD process, no SCHED_FIFO)", ext_nort["max"], "us", ""),
+        ("cycles/s (loaded, PD thread, external hand)", ext_thread["cycles_per_s"], "Hz", ""),
+        ("latency p99 (loaded, PD thread, external hand)", ext_thread["p99"], "us", goal_lat),
+        ("latency max (loaded, PD thread, external hand)", ext_thread["max"], "us", ""),
+        ("p99 ratio PD thread / PD process", ext_thread["p99"] / max(ext["p99"], 1e-9), "x", "same run"),
         ("cycles/s (loaded, GIL 0.1 ms)", loaded["cycles_per_s"], "Hz", "in-process sim"),
         ("latency p50 (loaded, GIL 0.1 ms)", loaded["p50"], "us", ""),
         ("latency p99 (loaded, GIL 0.1 ms)", loaded["p99"], "us", goal_lat),
         ("latency max (loaded, GIL 0.1 ms)", loaded["max"], "us", ""),
         ("rx delay p99 (loaded, GIL 0.1 ms)", loaded["rx_p99"], "us", "bus timestamp -> reader"),
-        ("sim late periods (loaded, GIL 0.1 ms)", loaded["sim_late"], "periods", "of the simulated hand"),
         ("incomplete cycles (loaded, GIL 0.1 ms)", loaded["incomplete"], "cycles", "0"),
         ("cycles/s (idle)", idle["cycles_per_s"], "Hz", ""),
         ("latency p50 (idle)", idle["p50"], "us", ""),
         ("latency p99 (idle)", idle["p99"], "us", ""),
         ("cycles/s (loaded, GIL 5 ms default)", loaded5["cycles_per_s"], "Hz", ""),
         ("latency p99 (loaded, GIL 5 ms default)", loaded5["p99"], "us", ""),
-        ("rx delay p99 (loaded, GIL 5 ms default)", loaded5["rx_p99"], "us", ""),
         ("p99 ratio GIL 5 ms / 0.1 ms", loaded5["p99"] / max(loaded["p99"], 1e-9), "x", "same run"),
         ("cycle arithmetic, plain floats", t_py, "us", ""),
         ("cycle arithmetic, numpy", t_np, "us", ""),

@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from _common import parse_args, report
+from _common import HostFloor, parse_args, report
 
 
 def _cpu_s() -> float:
@@ -53,6 +53,9 @@ def main() -> int:
         settings = SessionSettings(episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9)
         control = HeadlessControl(printer=lambda m: None)
         wall0, cpu0 = time.monotonic(), _cpu_s()
+        # A bare 10 Hz deadline loop in an otherwise idle process, at the tick thread's priority: the machine's floor.
+        floor = HostFloor(period_s=1.0 / fps, realtime_priority=settings.realtime_priority).__enter__()
+        fifo = []
         with AsyncEpisodeWriter(writer) as aw:
             session = RecordingSession(rig, aw, task, {}, settings, control)
             orig_record = session.record_episode
@@ -64,6 +67,7 @@ def main() -> int:
                     print(f"attempt {attempt} did not start: {result.reason}", file=sys.stderr)
                     return result
                 st = session._sync.stats
+                fifo.append(session._sync.priority_applied)
                 lateness.append(st.lateness_ns[: st.ticks].copy())
                 for k, a in st.ages_ns.items():
                     ages.setdefault(k, []).append(a[: st.ticks].copy())
@@ -76,6 +80,8 @@ def main() -> int:
             session.record_episode = record_episode
             results = session.run()
             aw.flush()
+        floor.__exit__(None, None, None)
+        host = floor.result()
         wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0
         commits = list(writer.commit_seconds)
         late_ticks = sum(r.sync.get("late_ticks", 0) for r in results)
@@ -95,11 +101,20 @@ def main() -> int:
         ("faulted attempts", sum(r.status == "faulted" for r in results), "", "0"),
         ("frames per episode (min)", int(min(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
         ("frames per episode (max)", int(max(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
+        ("tick thread SCHED_FIFO priority", settings.realtime_priority if all(fifo) and fifo else 0, "", "0: normal"),
         ("tick lateness p50", float(np.percentile(late, 50)), "ms", ""),
         ("tick lateness p99", float(np.percentile(late, 99)), "ms", "< 2 ms"),
         ("tick lateness max", float(late.max()), "ms", ""),
+        ("ticks over 2 ms late", 100.0 * float((late > 2.0).mean()), "%", "under 1 % for p99 < 2 ms"),
         ("late ticks (> 5 ms)", int(late_ticks), "ticks", ""),
         ("missed ticks (>= 1 period)", int(missed), "ticks", "0"),
+    ]
+    figures += [
+        ("host floor: bare 10 Hz loop lateness p50", host["p50_ms"], "ms", "idle process, same run"),
+        ("host floor: lateness p99", host["p99_ms"], "ms", ""),
+        ("host floor: lateness max", host["max_ms"], "ms", ""),
+        ("host floor: wake-ups over 2 ms late", host["late_2ms_pct"], "%", "the VM's own stalls"),
+        ("tick p99 / host floor p99", float(np.percentile(late, 99)) / max(host["p99_ms"], 1e-9), "x", "same run"),
     ]
     for k, parts in ages.items():
         a = np.concatenate(parts) / 1e6

@@ -15,6 +15,7 @@ from __future__ import annotations
 import atexit
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -52,6 +53,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+PD_ISOLATION = ("auto", "process", "thread")
+# Interfaces whose buses only exist inside one process: a PD loop in another process could not reach them.
+IN_PROCESS_INTERFACES = frozenset({"virtual"})
+
 # Latency and rate figures are kept over this many recent cycles (about 12 s at 333 Hz).
 _RING = 4096
 _RATE_WINDOW = 333
@@ -87,6 +92,12 @@ class AllegroConfig:
     channel: str = "can0"
     # Bus bitrate (bit/s); passed to interfaces that set it (pcan). The V4 hand runs at 1 Mbit/s.
     bitrate: int = 1_000_000
+    # Further keyword arguments for can.Bus (interface specific, e.g. {"peer": ...} for the simulated link).
+    bus_kwargs: dict[str, str] = field(default_factory=dict)
+    # Where the PD loop runs: "process" (its own process, so no thread of the recorder can hold the GIL it
+    # needs), "thread" (a thread of this process), or "auto": a process unless the bus object is passed in or
+    # the interface only exists inside this process ("virtual"). See tasa_data.drivers.allegro_process.
+    pd_isolation: str = "auto"
     # Allegro device id (0..3), the low two bits of every wire id; 0 unless the hand was reconfigured.
     device_id: int = 0
     # Expected hand side; None takes the hand profile's. A HAND_INFO that disagrees only warns.
@@ -116,6 +127,10 @@ class AllegroConfig:
     # receive releases the GIL, and getting it back from a CPU-bound thread waits up to this long, several
     # times per cycle: 0.1 ms keeps p99 latency under 1 ms with a busy recorder (benchmarks/bench_allegro.py).
     gil_switch_interval_s: float | None = 0.0001
+    # SCHED_FIFO priority for the `allegro-pd` thread (Linux; needs root, CAP_SYS_NICE or an rtprio limit in
+    # /etc/security/limits.conf). It then runs the moment its frames arrive instead of queueing behind other
+    # processes for the CPU. 0 keeps the normal scheduler; when not permitted the loop runs without it (logged).
+    realtime_priority: int = 50
 
     def resolved_handedness(self, profile: HandProfile) -> str:
         return profile.handedness if self.handedness is None else self.handedness
@@ -242,6 +257,10 @@ class AllegroHand:
             )
         if c.hold_pose_deg is not None and len(c.hold_pose_deg) != self._n:
             raise AllegroConfigError(f"Allegro hold_pose_deg has {len(c.hold_pose_deg)} values, expected {self._n}")
+        if not 0 <= c.realtime_priority <= 99:
+            raise AllegroConfigError(f"Allegro realtime_priority must be 0..99 (0: normal), got {c.realtime_priority}")
+        if c.pd_isolation not in PD_ISOLATION:
+            raise AllegroConfigError(f"Allegro pd_isolation must be one of {PD_ISOLATION}, got {c.pd_isolation!r}")
         if c.gil_switch_interval_s is not None and not c.gil_switch_interval_s > 0:
             raise AllegroConfigError(
                 f"Allegro gil_switch_interval_s must be > 0 or None, got {c.gil_switch_interval_s}"
@@ -293,7 +312,7 @@ class AllegroHand:
         c = self.config
         if self._bus is None:
             try:
-                self._bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+                self._bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.bus_kwargs)
             except (can.CanError, OSError, ValueError, ImportError) as e:
                 raise AllegroConnectError(
                     f"cannot open CAN {self._where}: {e}: check the adapter is plugged in and the interface is up "
@@ -528,6 +547,8 @@ class AllegroHand:
         snap = self._snapshot
         out: dict = {
             "connected": self._connected,
+            "pd_isolation": "thread",
+            "realtime": getattr(self, "realtime_applied", False),
             "cycles": n,
             "rate_hz": 0.0,
             "age_s": None if snap is None else (now - snap[3]) / 1e9,
@@ -579,7 +600,24 @@ class AllegroHand:
             pass  # the error below already says the link is gone
         self._error = err
 
+    def _apply_priority(self) -> None:
+        prio = self.config.realtime_priority
+        self.realtime_applied = False
+        if prio <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        try:  # pid 0 is the calling thread on Linux
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.realtime_applied = True
+        except OSError as e:
+            log.info(
+                "Allegro PD loop runs without SCHED_FIFO priority %d (%s): grant CAP_SYS_NICE or an rtprio limit "
+                "for tighter latency under load",
+                prio,
+                e.strerror or e,
+            )
+
     def _run(self) -> None:
+        self._apply_priority()
         # One flat loop on purpose: helper calls cost more than the arithmetic on the hot path.
         c = self.config
         k = self._counters

@@ -18,6 +18,7 @@ import numpy as np
 
 from tasa_data.cli import CliError, run_subcommands
 from tasa_data.drivers.allegro import AllegroConfig, AllegroError, AllegroHand, send_off
+from tasa_data.drivers.allegro_process import make_allegro_hand
 from tasa_data.hand import ALLEGRO_FINGERS, JOINTS_PER_FINGER, HandProfile
 
 
@@ -122,7 +123,7 @@ def _hand(cfg: AllegroCliConfig) -> Iterator[AllegroHand]:
         raise CliError(f"--handedness must be left or right, got {cfg.handedness!r}")
     profile = HandProfile(handedness=cfg.handedness)  # type: ignore[arg-type]
     try:
-        with _simulated(cfg), AllegroHand(_driver_config(cfg), profile=profile) as hand:
+        with _simulated(cfg), make_allegro_hand(_driver_config(cfg), profile=profile) as hand:
             yield hand
             err = hand.error()
             if err is not None:

@@ -86,7 +86,7 @@ class TasaFollower(Robot):
         return None if self._lease is None else self._lease.sim
 
     def _build(self) -> None:
-        from tasa_data.drivers.allegro import AllegroHand
+        from tasa_data.drivers.allegro_process import make_allegro_hand
         from tasa_data.drivers.xela import XelaStream
 
         c = self.config
@@ -98,10 +98,10 @@ class TasaFollower(Robot):
             hand_cfg = self._lease.sim.allegro_config()
             hand_cfg.watchdog_s = max(hand_cfg.watchdog_s, SIM_WATCHDOG_S)
             hand_cfg.connect_timeout_s = max(hand_cfg.connect_timeout_s, SIM_CONNECT_TIMEOUT_S)
-            self.hand = AllegroHand(hand_cfg, profile=self.profile)
+            self.hand = make_allegro_hand(hand_cfg, profile=self.profile)
         else:
             self.xela = XelaStream(c.xela, profile=self.profile)
-            self.hand = AllegroHand(c.allegro, profile=self.profile)
+            self.hand = make_allegro_hand(c.allegro, profile=self.profile)
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:

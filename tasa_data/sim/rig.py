@@ -47,6 +47,7 @@ class SimRig:
         preset: str | SimPreset = "default",
         seed: int = 0,
         profile: HandProfile = DEFAULT_PROFILE,
+        can_link: bool = True,
     ):
         self.task = get_task(task)
         self.condition = self.task.validate(condition)
@@ -58,6 +59,11 @@ class SimRig:
         self._threads: list[threading.Thread] = []
         self._tmp = Path(tempfile.mkdtemp(prefix="tasa-simrig-"))
         self.channel = f"tasa-sim-{uuid.uuid4().hex[:12]}"  # one virtual CAN channel per rig instance
+        # The simulated hand listens on a CAN link (a socket) so the driver's PD loop can run in its own process,
+        # as at a real rig; can_link=False puts it on an in-process python-can virtual bus instead.
+        self.can_link = bool(can_link)
+        self._hand_socket = str(self._tmp / "hand.sock")
+        self._link_bus = None
         self._operator_enabled = True
         self._started = False
         self._build_world(self.seed)
@@ -104,10 +110,14 @@ class SimRig:
         )
         self.calibration_path = self.calibration.save(self._tmp / "leader_calibration.json")
         self.chain.set_position_source(self._leader_counts)
+        if self.can_link:
+            from tasa_data.drivers.fake.can_link import CanLinkBus
+
+            self._link_bus = CanLinkBus(self._hand_socket)
         self.allegro = SimulatedAllegro(
             self.channel, interface="virtual", handedness=prof.handedness, profile=prof,
             initial_q=prof.expand_targets(self.world.q[0]), seed=self.seed,
-            damping=self.preset.rig_joint_damping_nms_per_rad,
+            damping=self.preset.rig_joint_damping_nms_per_rad, bus=self._link_bus,
         )  # fmt: skip
         self._nm_per_pwm = self.allegro.max_torque_nm / PWM_GLOBAL_MAX
         self._tau_motor = np.zeros(prof.n_joints)  # cached by sim-world: the hand's lock is held in the callback
@@ -260,6 +270,9 @@ class SimRig:
             self.allegro.stop()
             self.xela.stop()
         self._started = False
+        if self._link_bus is not None:
+            self._link_bus.shutdown()
+            self._link_bus = None
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self) -> SimRig:
@@ -283,13 +296,21 @@ class SimRig:
         return self.chain.serial()
 
     def allegro_config(self):
-        """AllegroConfig on this rig's own virtual CAN channel.
+        """AllegroConfig for this rig's simulated hand: its CAN link (PD loop in its own process by default), or
+        its own virtual CAN channel with can_link=False.
 
         The watchdog is looser than a real rig's (15 ms): the simulated hand's thread shares a possibly
         loaded host with the world, and a late frame here is the host's fault, not a cable's.
         """
         from tasa_data.drivers.allegro import AllegroConfig
 
+        if self.can_link:
+            from tasa_data.drivers.fake.can_link import INTERFACE
+
+            return AllegroConfig(
+                interface=INTERFACE, channel=self.channel, bus_kwargs={"peer": self._hand_socket},
+                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S,
+            )  # fmt: skip
         return AllegroConfig(
             interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S
         )

@@ -1,7 +1,8 @@
 """A simulated Allegro Hand V4 on a python-can bus: it speaks the V4 protocol and integrates joint dynamics.
 
 The `allegro-sim` thread answers RTR HAND_INFO, SERIAL and FINGER_POSE, streams the 4 FINGER_POSE frames every
-`period_ms` while the position period is non-zero and the servos are on (SET_PERIOD, SYSTEM_ON), and moves
+`period_ms` on its own clock while the position period is non-zero and the servos are on (SET_PERIOD, SYSTEM_ON)
+(sets it was late for are sent when it catches up, as a real hand's frames wait in the adapter's queue), and moves
 its 16 joints from the PWM it receives:
 
     torque_i = pwm_i / 1200 * max_torque_nm + external_i(q, qdot)        [N m]
@@ -77,6 +78,7 @@ class SimulatedAllegro:
         drop_rate: float = 0.0,
         seed: int = 0,
         log_maxlen: int = 200_000,
+        max_backlog_sets: int = 32,
         bus: can.BusABC | None = None,
     ):
         self.channel = channel
@@ -93,6 +95,7 @@ class SimulatedAllegro:
         self.damping = float(damping)
         self.answer_rtr = answer_rtr
         self.drop_rate = float(drop_rate)
+        self.max_backlog_sets = int(max_backlog_sets)
         self.profile = dataclasses.replace(profile, handedness=handedness)
         self._n = len(self.profile.all_joint_names)
         self._nf = self._n // JOINTS_PER_FINGER
@@ -118,6 +121,7 @@ class SimulatedAllegro:
         self._t_integrated = time.monotonic()
         self.pose_sets_sent = 0
         self.late_periods = 0
+        self.late_sets = 0
         self.frames_dropped = 0
         self._stream_t0: float | None = None
         self.link_error: str | None = None  # why the thread stopped early, if the bus failed
@@ -190,10 +194,11 @@ class SimulatedAllegro:
         return self._period_ms > 0 and self._servo_on and not self._paused
 
     def stream_stats(self) -> dict:
-        """Sets of 4 position frames sent, periods missed because the thread was late, achieved rate."""
+        """Sets of 4 position frames sent, sets sent late (catching up), periods skipped, achieved rate."""
         elapsed = None if self._stream_t0 is None else time.monotonic() - self._stream_t0
         return {
             "pose_sets_sent": self.pose_sets_sent,
+            "late_sets": self.late_sets,
             "late_periods": self.late_periods,
             "frames_dropped": self.frames_dropped,
             "rate_hz": (self.pose_sets_sent / elapsed) if elapsed else 0.0,
@@ -352,14 +357,26 @@ class SimulatedAllegro:
                     if self._stream_t0 is None:
                         self._stream_t0 = now
                 if now >= next_t:
+                    # The real hand streams on its own clock whatever the host does, and the frames of a host
+                    # stall wait in the adapter's queue: periods this thread was late for are sent now (up to
+                    # max_backlog_sets; beyond that they are skipped, keeping the phase, and counted).
+                    behind = int((now - next_t) / period)
+                    if behind > self.max_backlog_sets:
+                        skip = behind - self.max_backlog_sets
+                        self.late_periods += skip
+                        next_t += skip * period
+                    elif behind >= 1:
+                        self.late_sets += 1
                     self._integrate(now)
                     self._send_poses(range(self._nf))
                     self.pose_sets_sent += 1
                     next_t += period
-                    if next_t < now:  # more than a period late: skip ahead, keep the phase
-                        missed = int((now - next_t) / period) + 1
-                        self.late_periods += missed
-                        next_t += missed * period
+                    if behind >= 1:  # read the torques answering the backlog, so neither queue fills up
+                        for _ in range(64):
+                            msg = bus.recv(timeout=0.0)
+                            if msg is None:
+                                break
+                            self._handle(msg, time.monotonic())
                     continue
                 timeout = next_t - now
             else:
