@@ -2,7 +2,8 @@
 
 `check_dataset(root)` loads the dataset with stock `LeRobotDataset(repo_id, root=...)`, then checks the
 features against the hand profile's contract, the fps, one sidecar record per episode with the right
-length, a catalogue condition and the catalogue's split, monotonic tick times, and that no crash journal
+length, a catalogue condition and the catalogue's split, monotonic tick times, each camera's video (the
+mp4 exists, holds one frame per episode frame on the fps grid, and decodes), and that no crash journal
 is waiting. Each problem is one line naming what to check.
 """
 
@@ -69,14 +70,17 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
             f"{len(pending)} journaled episode(s) not yet in the dataset (a recorder was killed): "
             f"run `tasa-dataset repair --root {root}`"
         )
+    for missing in _missing_videos(root):
+        report.problems.append(f"{missing} is missing (a committed episode refers to it): check the videos/ folder")
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+        ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root, video_backend="pyav")
         report.episodes, report.frames = ds.num_episodes, ds.num_frames
         fps = ds.fps
         features = ds.features
         ep_lengths = {int(e["episode_index"]): int(e["length"]) for e in ds.meta.episodes}
+        ep_rows = {int(e["episode_index"]): e for e in ds.meta.episodes}
     except Exception as e:
         report.problems.append(
             f"stock LeRobotDataset does not load {root}: {type(e).__name__}: {str(e)[:300]}; "
@@ -110,6 +114,8 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
             )
         elif ft["names"] is not None and list(have.get("names") or []) != list(ft["names"]):
             report.problems.append(f"feature {key} names differ from the hand profile's")
+
+    _check_videos(root, ds, features, ep_rows, dinfo, report)
 
     try:
         records = sidecar.read_episodes(root)
@@ -157,6 +163,104 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
                 if np.any(cols[k] <= 0):
                     report.warnings.append(f"{k}: some frames have no sample time")
     return report
+
+
+def _missing_videos(root: Path) -> list[str]:
+    """Video files the episodes metadata refers to that are not there (stock lerobot fails to open those)."""
+    import pyarrow.parquet as pq
+
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8"))
+        template = info.get("video_path")
+        keys = [k for k, ft in info.get("features", {}).items() if ft.get("dtype") == "video"]
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not keys or not template:
+        return []
+    missing = []
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        if path.name.startswith("."):
+            continue
+        try:
+            rows = pq.read_table(path).to_pylist()
+        except Exception:
+            continue  # the lerobot load below reports an unreadable file
+        for row in rows:
+            for key in keys:
+                chunk, file = row.get(f"videos/{key}/chunk_index"), row.get(f"videos/{key}/file_index")
+                if chunk is None or file is None:
+                    continue
+                rel = template.format(video_key=key, chunk_index=int(chunk), file_index=int(file))
+                if not (root / rel).is_file():
+                    missing.append(f"episode {row.get('episode_index')}: video {rel}")
+    return missing
+
+
+def _video_frame_times(path: Path) -> list[float]:
+    """Presentation times (s) of every frame in an mp4, read from its packets (no decoding)."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        times = [float(p.pts * stream.time_base) for p in container.demux(stream) if p.pts is not None]
+    return sorted(times)
+
+
+def _check_videos(root: Path, ds: Any, features: dict, ep_rows: dict, dinfo: dict, report: CheckReport) -> None:
+    """Each video feature: lerobot's shape and names, and per episode an mp4 with one frame per episode frame."""
+    video_keys = [k for k, ft in features.items() if ft.get("dtype") == "video"]
+    try:
+        cameras = {c.feature_key for c in sidecar.cameras_of(dinfo)}
+    except sidecar.SidecarError as e:
+        report.problems.append(f"meta/tasa/dataset.json cameras: {e}")
+        cameras = set(video_keys)
+    for key in sorted(set(video_keys) - cameras):
+        report.warnings.append(f"video {key} has no camera entry in meta/tasa/dataset.json (not recorded here)")
+    for key in sorted(cameras - set(video_keys)):
+        report.problems.append(f"meta/tasa/dataset.json names camera video {key}, meta/info.json has no such feature")
+    fps, tol = float(ds.fps), float(getattr(ds, "tolerance_s", 1e-4))
+    for key in video_keys:
+        ft = features[key]
+        shape = tuple(ft.get("shape") or ())
+        if len(shape) != 3 or shape[2] != 3 or list(ft.get("names") or []) != sidecar.VIDEO_NAMES:
+            report.problems.append(
+                f"video {key}: shape {shape} names {ft.get('names')}, lerobot's layout is (height, width, 3) "
+                f"named {sidecar.VIDEO_NAMES}"
+            )
+        for idx, row in sorted(ep_rows.items()):
+            where = f"episode {idx}: video {key}"
+            try:
+                chunk, file = int(row[f"videos/{key}/chunk_index"]), int(row[f"videos/{key}/file_index"])
+                t_from = float(row[f"videos/{key}/from_timestamp"])
+            except (KeyError, TypeError, ValueError):
+                report.problems.append(f"{where}: no video columns in meta/episodes; try `tasa-dataset repair`")
+                continue
+            path = root / ds.meta.video_path.format(video_key=key, chunk_index=chunk, file_index=file)
+            if not path.is_file():
+                report.problems.append(f"{where}: {path.relative_to(root)} is missing; try `tasa-dataset repair`")
+                continue
+            try:
+                times = _video_frame_times(path)
+            except Exception as e:
+                report.problems.append(f"{where}: {path.relative_to(root)} does not open ({type(e).__name__}: {e})")
+                continue
+            length = int(row["length"])
+            # lerobot looks each frame up at from_timestamp + frame_index / fps, within its tolerance.
+            wanted = [t_from + i / fps for i in range(length)]
+            got = [t for t in times if t_from - tol <= t <= t_from + (length - 1) / fps + tol]
+            if len(got) != length or any(abs(a - b) > tol for a, b in zip(got, wanted, strict=False)):
+                report.problems.append(
+                    f"{where}: {len(got)} frames on the {fps:g} Hz grid in {path.relative_to(root)}, the episode has "
+                    f"{length}: the video does not match its episode"
+                )
+    if video_keys and ep_rows:
+        try:  # one frame through stock lerobot's decoder
+            first = int(ep_rows[min(ep_rows)]["dataset_from_index"])
+            ds[first]
+        except Exception as e:
+            report.problems.append(
+                f"video frames do not decode through LeRobotDataset ({type(e).__name__}: {str(e)[:200]})"
+            )
 
 
 def format_report(report: CheckReport) -> str:

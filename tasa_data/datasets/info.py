@@ -44,9 +44,24 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         for k, v in (s.get("stale") or {}).items():
             sync["stale"][k] += int(v)
         sync["lateness_ms_p99_max"] = max(sync["lateness_ms_p99_max"], float(s.get("lateness_ms_p99", 0.0)))
+    cameras = []
+    for key, ft in (info.get("features") or {}).items():
+        if isinstance(ft, dict) and ft.get("dtype") == "video":
+            vinfo = ft.get("info") or {}
+            shape = list(ft.get("shape") or [0, 0, 0])
+            cameras.append(
+                {
+                    "key": key,
+                    "height": shape[0],
+                    "width": shape[1],
+                    "codec": vinfo.get("video.codec"),
+                    "fps": vinfo.get("video.fps"),
+                }
+            )
     return {
         "root": str(root),
         "task": dinfo.get("task"),
+        "cameras": cameras,
         "fps": info.get("fps"),
         "episodes": info.get("total_episodes", 0),
         "frames": info.get("total_frames", 0),
@@ -94,6 +109,13 @@ def format_info(d: dict[str, Any]) -> str:
             f"  {g['task']:<11} {g['condition']:<26} {g['split']:<6} {g['episodes']:>8} "
             f"{g['duration_s']:>9.1f} {g['mean_episode_s']:>7.1f}  {outcomes}"
         )
+    for c in d.get("cameras") or []:
+        lines.append(
+            f"  camera: {c['key']} {c['width']}x{c['height']} video ({c['codec'] or 'not encoded yet'}, "
+            f"{c['fps'] or '-'} fps), one mp4 per episode"
+        )
+    if not d.get("cameras"):
+        lines.append("  cameras: none")
     s = d["sync"]
     stale = ", ".join(f"{k} {v}" for k, v in s["stale"].items() if v) or "none"
     lines.append(

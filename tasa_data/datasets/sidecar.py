@@ -1,7 +1,8 @@
 """The per-episode sidecar of a toolkit dataset: condition, split, outcome, rig, sync figures, baseline.
 
 It lives in the dataset's meta/ folder (`meta/tasa/episodes.jsonl`, one JSON object per episode, plus
-`meta/tasa/dataset.json` for the hand profile and format version). Stock lerobot tools leave it alone.
+`meta/tasa/dataset.json` for the hand profile, the cameras and the format version). Stock lerobot tools
+leave it alone.
 Appends are fsynced; whole rewrites go through a temporary file and an atomic rename, so a reader never
 sees a half-written sidecar.
 """
@@ -32,6 +33,86 @@ MAX_LINE_BYTES = 4 * 1024 * 1024
 
 class SidecarError(ValueError):
     """The sidecar is malformed or disagrees with the dataset; the message names the file and line."""
+
+
+VIDEO_NAMES = ["height", "width", "channels"]  # lerobot's axis names of an image / video feature
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A camera recorded as a video feature: its name, frame size and how its video is encoded.
+
+    Kept in `meta/tasa/dataset.json` under `cameras`, so a crash replay re-encodes with the same settings.
+    codec: an encoder lerobot accepts (`h264` is fast on a small CPU; `libsvtav1` is lerobot's default).
+    """
+
+    name: str = "front"
+    height: int = 240
+    width: int = 320
+    codec: str = "h264"
+    crf: int | None = 23
+    preset: str | None = "veryfast"
+    gop: int | None = 2
+    channels: int = 3
+
+    @property
+    def feature_key(self) -> str:
+        return f"observation.images.{self.name}"
+
+    @property
+    def stream(self) -> str:
+        """The synchronizer stream (and the sidecar's sync statistics key) of this camera."""
+        return f"camera_{self.name}"
+
+    @property
+    def timing_key(self) -> str:
+        """The int64 column with the monotonic ns time of the camera frame used for each tick."""
+        return f"timing.{self.stream}_ns"
+
+    def features(self) -> dict[str, dict]:
+        """The LeRobot features this camera adds: the video and the frame-time column."""
+        return {
+            self.feature_key: {
+                "dtype": "video",
+                "shape": (self.height, self.width, self.channels),
+                "names": list(VIDEO_NAMES),
+            },
+            self.timing_key: {"dtype": "int64", "shape": (1,), "names": None},
+        }
+
+    def encoder_config(self):
+        """lerobot's encoder settings for this camera (imports lerobot: call off the real-time threads)."""
+        from lerobot.configs.video import RGBEncoderConfig
+
+        kwargs: dict[str, Any] = {"vcodec": self.codec, "pix_fmt": "yuv420p", "g": self.gop, "crf": self.crf}
+        if self.preset is not None:
+            kwargs["preset"] = self.preset
+        return RGBEncoderConfig(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> CameraSpec:
+        if not isinstance(d, dict):
+            raise SidecarError(f"a camera entry must be a JSON object, got {type(d).__name__}")
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise SidecarError(f"unknown camera keys {sorted(unknown)}")
+        try:
+            spec = cls(**d)
+        except TypeError as e:
+            raise SidecarError(f"bad camera entry: {e}") from None
+        if not spec.name or not spec.name.replace("_", "").isalnum():
+            raise SidecarError(f"camera name {spec.name!r} must be letters, digits and underscores")
+        if spec.height <= 0 or spec.width <= 0:
+            raise SidecarError(f"camera {spec.name!r}: frame size {spec.width}x{spec.height} must be positive")
+        return spec
+
+
+def cameras_of(dataset_info: dict[str, Any]) -> list[CameraSpec]:
+    """The cameras stored in a dataset.json dict ([] for a camera-less dataset)."""
+    return [CameraSpec.from_dict(c) for c in dataset_info.get("cameras") or []]
 
 
 @dataclass

@@ -10,6 +10,11 @@ recorder loses the whole session. This writer never leaves the dataset in that s
    then `meta/tasks.parquet`, `meta/stats.json` and `meta/info.json` are replaced atomically;
 3. the sidecar record and the ground truth are saved, and the journal file is removed.
 
+A camera's frames (a `video` feature) travel raw in the journal; in step 2 they are encoded with lerobot's
+`StreamingVideoEncoder` into `videos/<key>/chunk-XXX/file-XXX.mp4` (one file per episode), which is
+fsynced and renamed into place before the episodes-metadata commit. A kill before the commit leaves an
+mp4 no episode refers to: repair quarantines it and the journal replay encodes the episode again.
+
 `repair(root)` (run by `open()` on every start, and by `tasa-dataset repair`) puts the dataset back in a
 loadable state after a kill at any of these points: it quarantines files no committed episode refers to,
 rebuilds info and stats from the committed episodes, trims a torn sidecar line, and replays the journal.
@@ -30,7 +35,7 @@ import re
 import shutil
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -39,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from tasa_data.datasets import sidecar
-from tasa_data.datasets.sidecar import EpisodeRecord
+from tasa_data.datasets.sidecar import CameraSpec, EpisodeRecord
 from tasa_data.datasets.tasks import get_task
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
@@ -55,6 +60,8 @@ _JOURNAL_RE = re.compile(r"^episode_(\d{6,})\.npz$")
 _TASK_KEY = "__task__"
 _RECORD_KEY = "__record__"
 _GT_PREFIX = "gt__"
+_VIDEO_FILE_RE = re.compile(r"^file-(\d+)\.mp4$")
+_CHUNK_RE = re.compile(r"^chunk-(\d+)$")
 
 
 class DatasetWriterError(RuntimeError):
@@ -198,7 +205,41 @@ class _LeRobotAppender:
         self.info = DatasetInfo.from_dict(json.loads(info_path.read_text(encoding="utf-8")))
         self.stats = load_stats(self.root) if self.info.total_episodes > 0 else None
         self.tasks = _read_tasks(self.root)
-        self.last = _last_episode_row(self.root)
+        self.video_keys = [k for k, ft in self.info.features.items() if ft.get("dtype") == "video"]
+        self.cameras = _camera_specs_for(self.root, self.info.features)
+        self.last = _last_episode_row(self.root, self.video_keys)
+
+    def _next_video_location(self, key: str) -> tuple[int, int]:
+        from lerobot.datasets.utils import update_chunk_file_indices
+
+        if self.last is None or self.last.get(f"videos/{key}/chunk_index") is None:
+            return 0, 0
+        return update_chunk_file_indices(
+            int(self.last[f"videos/{key}/chunk_index"]),
+            int(self.last[f"videos/{key}/file_index"]),
+            self.info.chunks_size,
+        )
+
+    def _append_video(self, key: str, frames: np.ndarray) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """Encode one episode's frames into its own mp4, published before the commit; (metadata, stats)."""
+        from lerobot.datasets.video_utils import get_video_duration_in_s, get_video_info
+
+        spec = self.cameras[key]
+        chunk, file = self._next_video_location(key)
+        path = self.root / self.info.video_path.format(video_key=key, chunk_index=chunk, file_index=file)
+        stats = encode_episode_video(frames, path, int(self.info.fps), spec)
+        ft = self.info.features[key]
+        if not ft.get("info"):
+            # lerobot records the video's properties once, probed from the first episode's file.
+            ft["info"] = get_video_info(path, spec.encoder_config())
+            _atomic_write_json(self.root / "meta" / "info.json", self.info.to_dict())
+        meta = {
+            f"videos/{key}/chunk_index": chunk,
+            f"videos/{key}/file_index": file,
+            f"videos/{key}/from_timestamp": 0.0,
+            f"videos/{key}/to_timestamp": float(get_video_duration_in_s(path)),
+        }
+        return meta, stats
 
     @property
     def num_episodes(self) -> int:
@@ -246,7 +287,7 @@ class _LeRobotAppender:
 
         buf: dict[str, Any] = {}
         for key, ft in features.items():
-            if key in frames:
+            if key in frames and ft["dtype"] != "video":
                 arr = np.asarray(frames[key], dtype=ft["dtype"])
                 buf[key] = arr.reshape(length) if tuple(ft["shape"]) == (1,) else arr
         buf["timestamp"] = (np.arange(length) / self.info.fps).astype(np.float32)
@@ -266,6 +307,12 @@ class _LeRobotAppender:
         pq.write_table(table, tmp, compression="snappy", use_dictionary=True)
         _publish(tmp, data_path)
 
+        # Videos are encoded and published before the commit, so a committed episode always has its mp4.
+        video_meta: dict[str, Any] = {}
+        for key in self.video_keys:
+            meta, ep_stats[key] = self._append_video(key, np.asarray(frames[key]))
+            video_meta.update(meta)
+
         if new_task:
             tasks_path = self.root / DEFAULT_TASKS_PATH
             tmp = _tmp_path(tasks_path)
@@ -281,6 +328,7 @@ class _LeRobotAppender:
             "data/file_index": df,
             "dataset_from_index": from_index,
             "dataset_to_index": from_index + length,
+            **video_meta,
         }
         ep_dict.update(flatten_dict({"stats": ep_stats}))
         ep_dict["meta/episodes/chunk_index"] = mc
@@ -301,7 +349,7 @@ class _LeRobotAppender:
         _atomic_write_json(self.root / "meta" / "info.json", self.info.to_dict())
 
         self.stats, self.tasks = stats, tasks
-        self.last = {k: ep_dict[k] for k in _LOCATION_COLUMNS}
+        self.last = {k: ep_dict[k] for k in _location_columns(self.video_keys)}
         return episode_index
 
 
@@ -315,6 +363,107 @@ _LOCATION_COLUMNS = (
     "meta/episodes/chunk_index",
     "meta/episodes/file_index",
 )
+
+
+def _video_columns(key: str) -> tuple[str, ...]:
+    return tuple(f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"))
+
+
+def _location_columns(video_keys: list[str] | tuple[str, ...] = ()) -> list[str]:
+    """The episodes-metadata columns that say where an episode's rows and videos are."""
+    cols = list(_LOCATION_COLUMNS)
+    for key in video_keys:
+        cols += _video_columns(key)
+    return cols
+
+
+def _info_video_keys(root: Path) -> list[str]:
+    try:
+        features = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8")).get("features", {})
+    except (OSError, json.JSONDecodeError):
+        return []
+    return [k for k, ft in features.items() if isinstance(ft, dict) and ft.get("dtype") == "video"]
+
+
+def _camera_specs_for(root: Path, features: Mapping[str, Any]) -> dict[str, CameraSpec]:
+    """Each video feature's camera (name, size, encoder) from meta/tasa/dataset.json, defaults otherwise."""
+    try:
+        known = {c.feature_key: c for c in sidecar.cameras_of(sidecar.read_dataset_info(root))}
+    except sidecar.SidecarError:
+        known = {}
+    out = {}
+    for key, ft in features.items():
+        if ft.get("dtype") != "video":
+            continue
+        if key in known:
+            out[key] = known[key]
+        else:  # a video feature the toolkit did not record: encode with the defaults at its size
+            height, width = int(ft["shape"][0]), int(ft["shape"][1])
+            out[key] = CameraSpec(name=key.rsplit(".", 1)[-1], height=height, width=width)
+    return out
+
+
+def _video_path(root: Path, key: str, chunk: int, file: int) -> Path:
+    from lerobot.datasets.utils import DEFAULT_VIDEO_PATH
+
+    return root / DEFAULT_VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+
+
+def _video_files(root: Path) -> list[tuple[str, int, int, Path]]:
+    """(video key, chunk, file, path) of every published mp4 under videos/ (temporary files excluded)."""
+    base = root / "videos"
+    if not base.is_dir():
+        return []
+    out = []
+    for p in sorted(base.glob("*/*/*.mp4")):
+        if p.name.startswith(".") or p.parent.parent.name.startswith("."):
+            continue
+        mc, mf = _CHUNK_RE.match(p.parent.name), _VIDEO_FILE_RE.match(p.name)
+        out.append((p.parent.parent.name, int(mc.group(1)) if mc else -1, int(mf.group(1)) if mf else -1, p))
+    return out
+
+
+def encode_episode_video(frames: np.ndarray, path: Path, fps: int, spec: CameraSpec) -> dict[str, np.ndarray]:
+    """Encode one episode's frames (T, H, W, 3 uint8) into `path` with lerobot's streaming encoder; returns the
+    episode's video statistics as lerobot stores them (per channel, in [0, 1]).
+
+    The mp4 is encoded in a temporary folder of the dataset, fsynced and renamed into place, so `path` holds
+    a whole video or nothing. Runs on the writer thread (PyAV releases the GIL while it encodes).
+    """
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+    tmp_dir = path.parents[2] / f"{TMP_PREFIX}{os.getpid()}-encode"
+    tmp_dir.mkdir(parents=True, exist_ok=True)
+    key = path.parents[1].name
+    # An unbounded queue: lerobot's encoder drops frames when its queue is full; here every frame is kept.
+    encoder = StreamingVideoEncoder(fps=fps, rgb_encoder=spec.encoder_config(), queue_maxsize=0)
+    try:
+        encoder.start_episode([key], tmp_dir)
+        for frame in frames:
+            encoder.feed_frame(key, frame)
+        mp4, raw_stats = encoder.finish_episode()[key]
+        if not mp4.exists() or mp4.stat().st_size == 0:
+            raise DatasetWriterError(f"video encoding of {key} gave no file: check the codec {spec.codec!r}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _publish(mp4, path)
+    finally:
+        encoder.close()
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    if raw_stats is not None:  # lerobot's own conversion of its running statistics (channels, then [0, 1])
+        return {
+            k: v if k == "count" else np.squeeze(np.asarray(v).reshape(1, -1, 1, 1) / 255.0, axis=0)
+            for k, v in raw_stats.items()
+        }
+    return _video_stats(frames)
+
+
+def _video_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel statistics of sampled frames, as lerobot computes them for an image feature."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, get_feature_stats, sample_indices
+
+    images = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in sample_indices(len(frames))])
+    stats = get_feature_stats(images, axis=(0, 2, 3), keepdims=True)
+    return {k: v if k == "count" else np.squeeze(v / 255.0, axis=0) for k, v in stats.items()}
 
 
 def _read_tasks(root: Path):
@@ -336,16 +485,18 @@ def _data_files(root: Path) -> list[Path]:
     return sorted(p for p in (root / "data").glob("*/*.parquet") if not p.name.startswith("."))
 
 
-def _last_episode_row(root: Path) -> dict[str, Any] | None:
+def _last_episode_row(root: Path, video_keys: list[str] | tuple[str, ...] = ()) -> dict[str, Any] | None:
     import pyarrow.parquet as pq
 
     files = _episode_meta_files(root)
     if not files:
         return None
-    table = pq.read_table(files[-1], columns=list(_LOCATION_COLUMNS))
+    names = set(pq.read_schema(files[-1]).names)
+    columns = [c for c in _location_columns(video_keys) if c in names]
+    table = pq.read_table(files[-1], columns=columns)
     if table.num_rows == 0:
         return None
-    return {k: table.column(k)[table.num_rows - 1].as_py() for k in _LOCATION_COLUMNS}
+    return {k: table.column(k)[table.num_rows - 1].as_py() for k in columns}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -417,12 +568,13 @@ def _committed_episodes(root: Path, report: RepairReport) -> list[dict[str, Any]
 
     rows: list[dict[str, Any]] = []
     broken = False
+    video_keys = _info_video_keys(root)
     for path in _episode_meta_files(root):
         if broken:
             _quarantine(root, path, report)
             continue
         try:
-            table = pq.read_table(path, columns=list(_LOCATION_COLUMNS))
+            table = pq.read_table(path, columns=_location_columns(video_keys))
         except Exception as e:  # a torn or foreign file: nothing after it can be trusted
             report.notes.append(f"unreadable episodes metadata {path.relative_to(root)} ({type(e).__name__})")
             broken = True
@@ -443,6 +595,13 @@ def _committed_episodes(root: Path, report: RepairReport) -> list[dict[str, Any]
                     break
                 if n < r["length"]:
                     ok = False
+                    break
+                # A committed episode's videos were published before its commit; a missing one is outside damage.
+                for key in video_keys:
+                    vc, vf = r[f"videos/{key}/chunk_index"], r[f"videos/{key}/file_index"]
+                    if vc is None or vf is None or not _video_path(root, key, vc, vf).is_file():
+                        ok = False
+                if not ok:
                     break
         if not ok:
             report.notes.append(f"episodes metadata {path.relative_to(root)} does not match its data")
@@ -474,6 +633,14 @@ def _rebuild_metadata(root: Path, rows: list[dict[str, Any]]) -> None:
         for r in table.select(stat_cols).to_pylist():
             flat = {k[len("stats/") :]: np.asarray(v) for k, v in r.items() if v is not None}
             stats_list.append(unflatten_dict(flat))
+    if rows:
+        from lerobot.datasets.video_utils import get_video_info
+
+        cameras = _camera_specs_for(root, info.features)
+        for key, spec in cameras.items():
+            first = rows[0]
+            path = _video_path(root, key, first[f"videos/{key}/chunk_index"], first[f"videos/{key}/file_index"])
+            info.features[key]["info"] = get_video_info(path, spec.encoder_config())
     stats_path = root / "meta" / "stats.json"
     if stats_list:
         _atomic_write_json(stats_path, serialize_dict(aggregate_stats(stats_list)))
@@ -488,6 +655,10 @@ def _metadata_consistent(root: Path, rows: list[dict[str, Any]]) -> bool:
         if rows:
             json.loads((root / "meta" / "stats.json").read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError):
+        return False
+    if rows and any(
+        ft.get("dtype") == "video" and not ft.get("info") for ft in info.get("features", {}).values()
+    ):  # killed before the first episode's video info reached info.json
         return False
     frames = int(rows[-1]["dataset_to_index"]) if rows else 0
     tasks = _read_tasks(root)
@@ -530,15 +701,18 @@ def _repair_sidecar(root: Path, n_episodes: int, report: RepairReport) -> dict[i
 
 
 def _remove_temp_files(root: Path, report: RepairReport) -> None:
-    for sub in ("data", "meta"):
+    for sub in ("data", "meta", "videos"):
         base = root / sub
         if not base.is_dir():
             continue
-        for p in base.rglob(f"{TMP_PREFIX}*"):
-            if QUARANTINE_DIR.as_posix() in p.as_posix():
+        for p in sorted(base.rglob(f"{TMP_PREFIX}*")):
+            if QUARANTINE_DIR.as_posix() in p.as_posix() or not p.exists():
                 continue
             with contextlib.suppress(OSError):
-                p.unlink()
+                if p.is_dir():  # a video encoder's folder of a killed session
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
                 report.removed_temp.append(str(p.relative_to(root)))
         for p in base.rglob(".*.tmp-*"):  # the sidecar's own temporary files
             with contextlib.suppress(OSError):
@@ -568,6 +742,13 @@ def _repair_locked(root: Path) -> RepairReport:
     for p in _data_files(root):
         m = re.match(r"chunk-(\d+)$", p.parent.name), re.match(r"file-(\d+)\.parquet$", p.name)
         if not (m[0] and m[1]) or (int(m[0].group(1)), int(m[1].group(1))) not in referenced:
+            _quarantine(root, p, report)
+    video_keys = _info_video_keys(root)
+    referenced_videos = {
+        (key, r[f"videos/{key}/chunk_index"], r[f"videos/{key}/file_index"]) for r in rows for key in video_keys
+    }
+    for key, chunk, file, p in _video_files(root):
+        if (key, chunk, file) not in referenced_videos:  # published before a commit that never came
             _quarantine(root, p, report)
     if not _metadata_consistent(root, rows):
         _rebuild_metadata(root, rows)
@@ -636,13 +817,37 @@ def repair(root: str | Path) -> RepairReport:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _warm_imports() -> None:
+def _warm_imports(videos: bool = False) -> None:
     """Import what an append needs now: importing torch and datasets later, on the writer thread, would hold
     the GIL for seconds while an episode is being recorded."""
     import datasets  # noqa: F401
     import pandas  # noqa: F401
     import pyarrow.parquet  # noqa: F401
     from lerobot.datasets import compute_stats, feature_utils, utils  # noqa: F401
+
+    if videos:
+        import av
+        from lerobot.datasets import video_utils  # noqa: F401
+
+        # FFmpeg's own log prints every encoder's statistics to stderr at INFO (lerobot's encoder hands logging
+        # back to it after each video); keep its warnings and errors only.
+        av.logging.set_libav_level(av.logging.WARNING)
+
+
+def _stack_camera_frames(key: str, frames: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A camera's frames (a list of H x W x 3 uint8 arrays, or one T x H x W x 3 array) as one array."""
+    try:
+        arr = np.stack(frames) if isinstance(frames, list | tuple) else np.asarray(frames)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"frames[{key!r}]: the camera frames do not stack ({e}): check the camera stream") from None
+    if arr.dtype != np.uint8:
+        raise ValueError(f"frames[{key!r}] must be uint8 images, got {arr.dtype}")
+    if arr.ndim != 1 + len(shape) or tuple(arr.shape[1:]) != shape:
+        raise ValueError(
+            f"frames[{key!r}] has shape {arr.shape}, expected (T, {', '.join(map(str, shape))}): check that "
+            "devices.camera.config width/height match the camera"
+        )
+    return arr
 
 
 def _now_iso() -> str:
@@ -655,6 +860,8 @@ class DatasetWriter:
     root: dataset folder (created if missing). task: catalogue name (`self_touch`, `pencil`, ...).
     fps: frame rate of the recording. profile: the hand profile (feature names and sizes).
     rig: `real`, `sim`, `fake` or `import`, stored in each record. repo_id: default `local/<folder name>`.
+    cameras: cameras recorded as video features (`observation.images.<name>`, with a `timing.camera_<name>_ns`
+    column); a dataset keeps the cameras it was created with.
     """
 
     def __init__(
@@ -665,6 +872,7 @@ class DatasetWriter:
         profile: HandProfile = DEFAULT_PROFILE,
         rig: str = "sim",
         repo_id: str | None = None,
+        cameras: Sequence[CameraSpec] = (),
     ) -> None:
         self.root = Path(root)
         self.task = get_task(task)
@@ -676,7 +884,13 @@ class DatasetWriter:
         self.profile = profile
         self.rig = rig
         self.repo_id = repo_id or f"local/{self.root.name}"
+        self.cameras = tuple(cameras)
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise DatasetWriterError(f"camera names must be distinct, got {names}")
         self.features = profile.feature_spec()
+        for cam in self.cameras:
+            self.features.update(cam.features())
         self._appender: _LeRobotAppender | None = None
         self._lock_fd: int | None = None
         self._lock_cm: contextlib.AbstractContextManager | None = None
@@ -701,8 +915,15 @@ class DatasetWriter:
                     log.warning("repaired %s", self.last_repair)
             else:
                 self._create()
+            for cam in self.cameras:
+                try:
+                    cam.encoder_config()
+                except ValueError as e:
+                    raise DatasetWriterError(
+                        f"camera {cam.name!r}: {e}: set devices.camera.config.codec (h264, or libsvtav1 as lerobot)"
+                    ) from None
             sidecar.write_dataset_info(self.root, self._dataset_info())
-            _warm_imports()
+            _warm_imports(videos=bool(self.cameras))
             self._appender = _LeRobotAppender(self.root)
         except BaseException:
             self._release_lock()
@@ -711,13 +932,16 @@ class DatasetWriter:
         return self
 
     def _dataset_info(self) -> dict[str, Any]:
-        return {
+        info = {
             "task": self.task.name,
             "fps": self.fps,
             "profile": self.profile.to_dict(),
             "repo_id": self.repo_id,
             "rig": self.rig,
         }
+        if self.cameras:  # how the videos are encoded, also when a crash replay encodes one again
+            info["cameras"] = [c.to_dict() for c in self.cameras]
+        return info
 
     def _create(self) -> None:
         from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
@@ -736,7 +960,11 @@ class DatasetWriter:
                 "resume; choose an empty or new --root"
             )
         info = create_empty_dataset_info(
-            CODEBASE_VERSION, self.fps, {**self.features, **DEFAULT_FEATURES}, use_videos=False, robot_type=ROBOT_TYPE
+            CODEBASE_VERSION,
+            self.fps,
+            {**self.features, **DEFAULT_FEATURES},
+            use_videos=bool(self.cameras),
+            robot_type=ROBOT_TYPE,
         )
         _atomic_write_json(self.root / "meta" / "info.json", info.to_dict())
 
@@ -751,7 +979,22 @@ class DatasetWriter:
         if "profile" in existing and existing["profile"] != self.profile.to_dict():
             problems.append(f"hand profile {existing['profile']} (asked {self.profile.to_dict()})")
         feats = info.get("features", {})
+        have_video = sorted(k for k, ft in feats.items() if isinstance(ft, dict) and ft.get("dtype") == "video")
+        asked_video = sorted(c.feature_key for c in self.cameras)
+        skip: set[str] = set()
+        if have_video != asked_video:
+            if not have_video:
+                problems.append(
+                    f"no camera (asked {', '.join(asked_video)}: leave devices.camera out of the rig config)"
+                )
+            elif not asked_video:
+                problems.append(f"camera video {', '.join(have_video)} (asked none: name the camera in devices.camera)")
+            else:
+                problems.append(f"camera videos {have_video} (asked {asked_video})")
+            skip = {k for c in self.cameras for k in c.features()}
         for key, ft in self.features.items():
+            if key in skip:
+                continue
             have = feats.get(key)
             if have is None or have.get("dtype") != ft["dtype"] or tuple(have.get("shape", ())) != tuple(ft["shape"]):
                 problems.append(
@@ -806,8 +1049,11 @@ class DatasetWriter:
         out: dict[str, np.ndarray] = {}
         length = None
         for key, ft in self.features.items():
-            arr = np.asarray(frames[key])
             shape = tuple(ft["shape"])
+            if ft["dtype"] == "video":
+                arr = _stack_camera_frames(key, frames[key], shape)
+            else:
+                arr = np.asarray(frames[key])
             if shape == (1,) and arr.ndim == 1:
                 arr = arr.reshape(-1, 1)
             if arr.ndim != 1 + len(shape) or tuple(arr.shape[1:]) != shape:
@@ -816,7 +1062,9 @@ class DatasetWriter:
                 length = arr.shape[0]
             elif arr.shape[0] != length:
                 raise ValueError(f"frames[{key!r}] has {arr.shape[0]} frames, other keys have {length}")
-            if ft["dtype"].startswith("float"):
+            if ft["dtype"] == "video":
+                pass
+            elif ft["dtype"].startswith("float"):
                 if not np.issubdtype(arr.dtype, np.number):
                     raise ValueError(f"frames[{key!r}] must be numeric, got {arr.dtype}")
                 arr = arr.astype(ft["dtype"], copy=False)

@@ -3,6 +3,7 @@
     tasa-record --task pencil --condition.diameter=0.7 --condition.angle=-20 --episodes 10 --root data/pencil
     tasa-record --rig real --config_path rig.yaml --task self_touch --episodes 20 --root data/self_touch
     tasa-record --rig sim --task self_touch --episodes 3 --episode_s 5 --headless true --root demo-out/st
+    tasa-record --rig sim --devices.camera.backend=sim --headless true --root demo-out/st_cam   # + fake webcam
 
 The split comes from the task catalogue (a condition not in it is refused, with the valid values). An
 existing dataset is resumed (and repaired first if the last session was killed). Every saved episode is
@@ -49,6 +50,7 @@ class RecordConfig:
     # Which rig: real (devices from the rig config), sim (simulated world) or fake (wire fakes, no world).
     rig: str = "sim"
     # Per-device backend and driver config; usually from --config_path rig.yaml (see docs/recording.md).
+    # A webcam is recorded when devices.camera is given (e.g. --devices.camera.backend=fake for a quick try).
     devices: RigConfig = field(default_factory=RigConfig)
     # Hand profile: default (index + thumb) or four_finger.
     profile: str = "default"
@@ -82,8 +84,9 @@ class RecordConfig:
     seed: int = 0
     # Progress line period (s).
     progress_every_s: float = 1.0
-    # SCHED_FIFO priority for the tick thread (Linux, needs CAP_SYS_NICE); 0 keeps normal scheduling.
-    realtime_priority: int = 0
+    # SCHED_FIFO priority for the tick thread (Linux; needs root, CAP_SYS_NICE or an rtprio limit), below the
+    # Allegro PD loop's 50; where it is not permitted the tick runs normally. 0 keeps normal scheduling.
+    realtime_priority: int = 40
     log_level: str = "INFO"
 
 
@@ -132,7 +135,30 @@ def record(cfg: RecordConfig) -> int:
         file=sys.stderr,
         flush=True,
     )
-    writer = DatasetWriter(Path(cfg.root), task.name, fps=cfg.fps, profile=profile, rig=cfg.rig, repo_id=cfg.repo_id)
+    cameras = devices.camera_specs()
+    if devices.camera is not None:
+        from tasa_data.recorders.camera import CameraError
+
+        try:
+            devices.camera.config.validate()
+        except CameraError as e:
+            raise CliError(str(e)) from None
+        cam = devices.camera.config
+        print(
+            f"tasa-record: camera {cam.name!r} ({devices.camera.backend}) {cam.width}x{cam.height} at {cam.fps} fps "
+            f"-> observation.images.{cam.name}, {cam.codec}",
+            file=sys.stderr,
+            flush=True,
+        )
+    writer = DatasetWriter(
+        Path(cfg.root),
+        task.name,
+        fps=cfg.fps,
+        profile=profile,
+        rig=cfg.rig,
+        repo_id=cfg.repo_id,
+        cameras=cameras,
+    )
     try:
         writer.open()
     except DatasetWriterError as e:

@@ -1,10 +1,11 @@
-"""The rig: the leader, the Allegro hand and the XELA sensors, each built by a named backend (real, fake, sim).
+"""The rig: the leader, the Allegro hand, the XELA sensors and an optional camera, each built by a named backend.
 
 A small registry maps (device, backend name) to a constructor, as python-can maps interface names to bus
 classes: `real` builds the driver from its config (ports, channel, URL), `fake` starts the driver's
 wire-level fake on loopback and connects the real driver to it, `sim` takes the driver configs from the
-simulated world (`tasa_data.sim.SimRig`). Code above this module only sees the drivers' interfaces.
-Other backends can be added with `register_backend`.
+simulated world (`tasa_data.sim.SimRig`). The camera (absent unless the rig config names one) is lerobot's
+OpenCV camera for `real` and a deterministic fake for `fake` and `sim`. Code above this module only sees
+the drivers' interfaces. Other backends can be added with `register_backend`.
 """
 
 from __future__ import annotations
@@ -21,15 +22,17 @@ from typing import Any
 
 import numpy as np
 
+from tasa_data.datasets.sidecar import CameraSpec
 from tasa_data.drivers.allegro import AllegroConfig
 from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
 from tasa_data.drivers.xela import XelaConfig
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.recorders.camera import CameraConfig
 from tasa_data.recorders.sync import StreamSource
 
 log = logging.getLogger(__name__)
 
-DEVICES = ("leader", "allegro", "xela")
+DEVICES = ("leader", "allegro", "xela", "camera")
 RIG_KINDS = ("real", "sim", "fake")
 
 
@@ -62,19 +65,36 @@ class XelaDevice:
 
 
 @dataclass
+class CameraDevice:
+    """A webcam filming the trials: which backend builds it (real: lerobot's OpenCV camera; fake/sim: a
+    synthetic pattern) and its config (index or path, size, rate, video codec)."""
+
+    backend: str = "real"
+    config: CameraConfig = field(default_factory=CameraConfig)
+
+
+@dataclass
 class RigConfig:
     """One backend and driver config per device (the `devices:` section of a rig YAML/JSON file)."""
 
     leader: LeaderDevice = field(default_factory=LeaderDevice)
     allegro: AllegroDevice = field(default_factory=AllegroDevice)
     xela: XelaDevice = field(default_factory=XelaDevice)
+    # Optional webcam recorded as the video feature observation.images.<name>; None: no camera.
+    camera: CameraDevice | None = None
     # Simulated world preset (backend `sim` only).
     sim_preset: str = "default"
 
     def with_backend(self, backend: str) -> RigConfig:
         """The same config with every device on one backend (`--rig sim` / `--rig fake`)."""
         self.leader.backend = self.allegro.backend = self.xela.backend = backend
+        if self.camera is not None:
+            self.camera.backend = backend
         return self
+
+    def camera_specs(self) -> list[CameraSpec]:
+        """The cameras the dataset records (name, frame size, encoder), [] without a camera."""
+        return [] if self.camera is None else [self.camera.config.spec()]
 
 
 @dataclass
@@ -145,9 +165,9 @@ def _leader_real(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_real(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro import AllegroHand
+    from tasa_data.drivers.allegro_process import make_allegro_hand
 
-    return AllegroHand(cfg, profile=ctx.profile)
+    return make_allegro_hand(cfg, profile=ctx.profile)  # the PD loop in its own process (pd_isolation)
 
 
 def _xela_real(ctx: RigContext, cfg: XelaConfig):
@@ -207,19 +227,29 @@ def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro import AllegroHand
+    import tempfile
+
+    from tasa_data.drivers.allegro_process import make_allegro_hand
     from tasa_data.drivers.fake.allegro import SimulatedAllegro
+    from tasa_data.drivers.fake.can_link import INTERFACE, CanLinkBus
 
     channel = f"tasa-fake-{os.getpid()}-{next(_channel_ids)}"
-    fake = SimulatedAllegro(channel, interface="virtual", handedness=ctx.profile.handedness, profile=ctx.profile)
+    # The simulated hand listens on a CAN link (a socket), so the driver's PD loop runs in its own process as
+    # with a real adapter.
+    link_dir = tempfile.mkdtemp(prefix="tasa-fake-can-")
+    hand_socket = os.path.join(link_dir, "hand.sock")
+    link = CanLinkBus(hand_socket)
+    fake = SimulatedAllegro(channel, handedness=ctx.profile.handedness, profile=ctx.profile, bus=link)
     fake.start()
     ctx.fakes["allegro"] = fake
+    ctx.cleanup.append(lambda: os.rmdir(link_dir) if os.path.isdir(link_dir) else None)
+    ctx.cleanup.append(link.shutdown)
     ctx.cleanup.append(fake.stop)
-    cfg.interface, cfg.channel = "virtual", channel
+    cfg.interface, cfg.channel, cfg.bus_kwargs = INTERFACE, channel, {"peer": hand_socket}
     # The fake's 333 Hz stream is a Python thread: on a loaded machine it can pause for tens of ms, which the
     # real hand never does. A wider watchdog keeps fake rigs usable there; the real default stays 15 ms.
     cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
-    return AllegroHand(cfg, profile=ctx.profile)
+    return make_allegro_hand(cfg, profile=ctx.profile)
 
 
 def _xela_fake(ctx: RigContext, cfg: XelaConfig):
@@ -247,11 +277,11 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro import AllegroHand
+    from tasa_data.drivers.allegro_process import make_allegro_hand
 
     cfg = ctx.get_sim().allegro_config()
     cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)  # the simulated hand is a Python thread too
-    return AllegroHand(cfg, profile=ctx.profile)
+    return make_allegro_hand(cfg, profile=ctx.profile)
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):
@@ -260,10 +290,26 @@ def _xela_sim(ctx: RigContext, cfg: XelaConfig):
     return XelaStream(ctx.get_sim().xela_config(), profile=ctx.profile)
 
 
+# ----- camera: lerobot's OpenCV camera, or the deterministic fake for both fake and sim rigs -----
+def _camera_real(ctx: RigContext, cfg: CameraConfig):
+    from tasa_data.recorders.camera import OpenCVCameraAdapter
+
+    return OpenCVCameraAdapter(cfg)
+
+
+def _camera_fake(ctx: RigContext, cfg: CameraConfig):
+    from tasa_data.recorders.camera import FakeCamera
+
+    camera = FakeCamera(cfg)
+    ctx.fakes["camera"] = camera
+    return camera
+
+
 for _dev, _real, _fake, _sim in (
     ("leader", _leader_real, _leader_fake, _leader_sim),
     ("allegro", _allegro_real, _allegro_fake, _allegro_sim),
     ("xela", _xela_real, _xela_fake, _xela_sim),
+    ("camera", _camera_real, _camera_fake, _camera_fake),
 ):
     register_backend(_dev, "real", _real)
     register_backend(_dev, "fake", _fake)
@@ -278,6 +324,8 @@ class StreamBounds:
     action: float = 0.05
     tactile: float = 0.1
     leader: float = 0.1
+    # The camera's latest frame (rig config with a camera only); a 30 fps camera renews it every 33 ms.
+    camera: float = 0.1
 
 
 class Rig:
@@ -301,12 +349,15 @@ class Rig:
         self.leader: Any = None
         self.hand: Any = None
         self.xela: Any = None
+        self.camera: Any = None
         self._connected: list[Any] = []
 
     @property
     def kind(self) -> str:
         """`real`, `sim` or `fake` for the sidecar (sim or fake if any device is)."""
         names = {self.config.leader.backend, self.config.allegro.backend, self.config.xela.backend}
+        if self.config.camera is not None:
+            names.add(self.config.camera.backend)
         for k in ("sim", "fake"):
             if k in names:
                 return k
@@ -326,12 +377,26 @@ class Rig:
             raise RigError(f"{device} backend {spec.backend!r} is unknown; choose one of {', '.join(table)}")
         return table[spec.backend](self.ctx, spec.config)
 
+    def camera_specs(self) -> list[CameraSpec]:
+        """The cameras this rig records (for the episode buffer and the dataset writer)."""
+        return self.config.camera_specs()
+
     def connect(self) -> Rig:
         try:
+            devices: list[tuple[str, Any]] = []
+            if self.config.camera is not None:  # first: a camera that does not open fails before the hand moves
+                try:
+                    self.camera = self._build("camera", self.config.camera)
+                except RigError:
+                    raise
+                except Exception as e:  # a bad camera config: name the section to fix
+                    raise RigError(f"camera ({self.config.camera.backend}) could not be built: {e}") from e
+                devices.append(("camera", self.camera))
             self.xela = self._build("xela", self.config.xela)
             self.hand = self._build("allegro", self.config.allegro)
             self.leader = self._build("leader", self.config.leader)
-            for name, dev in (("xela", self.xela), ("allegro", self.hand), ("leader", self.leader)):
+            devices += [("xela", self.xela), ("allegro", self.hand), ("leader", self.leader)]
+            for name, dev in devices:
                 try:
                     dev.connect()
                 except Exception as e:
@@ -384,12 +449,23 @@ class Rig:
             t = leader.follower_targets()
             return None if t is None else (np.asarray(t[0], dtype=np.float32), t[1])
 
-        return [
+        streams = [
             StreamSource("follower", follower, b.follower, hand.error),
             StreamSource("tactile", tactile, b.tactile, xela.error),
             StreamSource("action", action, b.action, hand.error),
             StreamSource("leader", leader_targets, b.leader, leader.error),
         ]
+        camera = self.camera
+        if camera is not None:
+
+            def camera_frame():
+                # The frame by reference: the camera makes a new array per frame, so nothing is copied here.
+                f = camera.latest()
+                return None if f is None else (f.image, f.timestamp_ns)
+
+            for spec in self.camera_specs():
+                streams.append(StreamSource(spec.stream, camera_frame, b.camera, camera.error))
+        return streams
 
     def wait_ready(self, timeout_s: float = 5.0, bounds: StreamBounds | None = None) -> None:
         """Wait until every stream has a fresh sample; raises RigError naming the silent ones."""
@@ -420,7 +496,10 @@ class Rig:
 
     def health(self) -> dict[str, Any]:
         out = {}
-        for name, dev in (("leader", self.leader), ("allegro", self.hand), ("xela", self.xela)):
+        devices = [("leader", self.leader), ("allegro", self.hand), ("xela", self.xela)]
+        if self.camera is not None:
+            devices.append(("camera", self.camera))
+        for name, dev in devices:
             try:
                 out[name] = dev.health() if dev is not None else {}
             except Exception as e:  # a health snapshot must never stop the recorder

@@ -46,7 +46,7 @@ class SessionSettings:
     ready_timeout_s: float = 5.0
     progress_every_s: float = 1.0
     seed: int = 0
-    realtime_priority: int = 0  # SCHED_FIFO priority of the tick thread (0: normal scheduling)
+    realtime_priority: int = 40  # SCHED_FIFO priority of the tick thread where permitted (0: normal scheduling)
 
 
 @dataclass
@@ -151,7 +151,7 @@ class RecordingSession:
             msg = f"episode {saved_so_far + 1} could not start: {e}"
             self.control.notify(msg)
             return EpisodeResult(attempt, "faulted", 0, reason=str(e))
-        buf = EpisodeBuffer(self.rig.profile, s.episode_frames)
+        buf = EpisodeBuffer(self.rig.profile, s.episode_frames, cameras=self.rig.camera_specs())
         sim = self.rig.sim
         display = self.display
         control = self.control
@@ -246,7 +246,10 @@ class RecordingSession:
         left = (s.episode_frames - frames) / s.fps
         h = self.rig.health()
         rates = []
-        for name, key in (("leader", "leader"), ("hand", "allegro"), ("xela", "xela")):
+        devices = [("leader", "leader"), ("hand", "allegro"), ("xela", "xela")]
+        if "camera" in h:
+            devices.append(("camera", "camera"))
+        for name, key in devices:
             r = h.get(key, {}).get("rate_hz")
             rates.append(f"{name} {r:.0f} Hz" if isinstance(r, int | float) else f"{name} -")
         st = sync.stats

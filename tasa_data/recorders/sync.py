@@ -142,7 +142,7 @@ class Synchronizer:
     fps: tick rate. on_tick: called on the tick thread with each `Tick` (keep it short; no disk).
     late_after_s: lateness above which a tick counts as late (a tick a whole period late counts as missed).
     fault_after_s: how long a stream may stay stale (or silent) before the run stops with a fault.
-    spin_s: the last part of each wait is spent yielding in a loop instead of sleeping (sleep overshoot).
+    spin_s: the last part of each wait is spent spinning instead of sleeping (sleep overshoot, GIL hand-over).
     """
 
     def __init__(
@@ -218,9 +218,13 @@ class Synchronizer:
         remaining = deadline_ns - self.clock()
         if remaining > self.spin_ns:
             self._stop.wait((remaining - self.spin_ns) / NS)
-        # Sleeping overshoots by up to a scheduler slice; the last stretch yields the GIL in a loop instead.
-        while self.clock() < deadline_ns and not self._stop.is_set():
-            time.sleep(0)
+        # Wake spin_s early and spin to the deadline holding the GIL: the wake-up's overshoot and the wait for
+        # the GIL (up to the switch interval behind a busy thread) are then paid before the deadline, not after.
+        # (Yielding in this loop would hand the GIL back each time and pay the wait again.)
+        clock, stop = self.clock, self._stop
+        while clock() < deadline_ns:
+            if stop.is_set():
+                return
 
     def run(self, n_ticks: int | None, t0_ns: int | None = None) -> SyncStats:
         """Tick in the calling thread until n_ticks were emitted, stop() or a fault; returns the stats."""
