@@ -1,6 +1,6 @@
 """Recording benchmark: the 10 Hz synchronizer on the simulated rig (or the wire fakes) while episodes are saved.
 
-Records back-to-back episodes for about two minutes (20 s with --quick) through the real session, writer
+Records back-to-back episodes for three minutes (20 s with --quick) through the real session, writer
 thread included, then runs lerobot-record's pacing (sleep what is left of the period after each iteration,
 stop on elapsed time) on the same streams for comparison. Prints tick lateness p50/p99/max, sample ages per
 stream, frames per episode against fps x duration, commit time per episode, and CPU use.
@@ -39,7 +39,7 @@ def main() -> int:
     from tasa_data.recorders.sync import relative_sleep_run
 
     backend = "fake" if simrig_class() is None else "sim"
-    total_s = 20.0 if args.quick else 100.0
+    total_s = 20.0 if args.quick else 180.0
     episode_s = 10.0 if args.quick else 20.0
     fps = 10
     frames = int(episode_s * fps)

@@ -26,11 +26,6 @@ from reliability.soak import TORQUE_OFF_SLACK_S, KeepingWriter  # noqa: E402
 pytestmark = pytest.mark.e2e
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known flake, open: in full-suite runs the simulated hand's torque-off after a stream stop is sometimes "
-    "seen later than watchdog + 0.25 s (2 of 4 full runs on 2026-12-12); the soak checks the same property",
-)
 def test_faults_on_the_simulated_rig_are_detected_and_handled(tmp_path):
     pytest.importorskip("tasa_data.sim.rig")
     from tasa_data.datasets.tasks import get_task

@@ -587,7 +587,11 @@ class AllegroHand:
 
     # ----- the control loop (thread `allegro-pd`) -----
     def _fail(self, err: AllegroError) -> None:
-        """Zero torque, then SYSTEM_OFF, and keep the error for error(); the loop ends after this."""
+        """Keep the error for error(), then zero torque and SYSTEM_OFF; the loop ends after this.
+
+        The error is kept first, so whoever sees the hand go off also finds the reason in error().
+        """
+        self._error = err
         bus = self._bus
         dev = self.config.device_id
         zero = proto.encode_torques((0,) * JOINTS_PER_FINGER)
@@ -597,8 +601,7 @@ class AllegroHand:
                     bus.send(proto.frame(msg_id, zero, dev))
                 bus.send(proto.frame(proto.SYSTEM_OFF, b"", dev))
         except (can.CanError, OSError):
-            pass  # the error below already says the link is gone
-        self._error = err
+            pass  # the error kept above already says the link is gone
 
     def _apply_priority(self) -> None:
         prio = self.config.realtime_priority

@@ -167,6 +167,12 @@ class _SharedHand(AllegroHand):
     def _snapshot(self) -> tuple | None:
         return self._snap_local
 
+    def _fail(self, err: AllegroError) -> None:
+        # Flag the error before the torque-off frames go out: a caller that sees the hand go off then
+        # always finds the reason in error().
+        self._block.ints[_STATUS] = 1
+        super()._fail(err)
+
     @_snapshot.setter
     def _snapshot(self, snap: tuple | None) -> None:
         self._snap_local = snap
