@@ -9,6 +9,7 @@ episode is not saved (kept with `extra.fault` only when asked). Discarded episod
 
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from collections.abc import Callable
@@ -47,6 +48,8 @@ class SessionSettings:
     progress_every_s: float = 1.0
     seed: int = 0
     realtime_priority: int = 40  # SCHED_FIFO priority of the tick thread where permitted (0: normal scheduling)
+    # Collect garbage between episodes and freeze the heap for the episode (see _settle_heap).
+    freeze_gc: bool = True
 
 
 @dataclass
@@ -120,6 +123,8 @@ class RecordingSession:
                     break
         finally:
             self.teleop.stop()
+            if s.freeze_gc:
+                gc.unfreeze()
         return self.results
 
     @property
@@ -127,8 +132,27 @@ class RecordingSession:
         return [r for r in self.results if r.status == "faulted"]
 
     # ----- one episode -----
+    def _settle_heap(self) -> None:
+        """A full garbage collection, between episodes, then the heap frozen for the episode.
+
+        With torch and lerobot loaded the heap holds millions of objects, and a full collection, which holds
+        the GIL throughout, took 90-150 ms on the development machine: the tick (and teleop) could not run,
+        and a 10 Hz tick was missed. Frozen objects are left out of collections, so during the episode the
+        collector only looks at what the episode allocated. Unfreezing first means nothing is frozen for more
+        than one episode: garbage created in one episode is still collected before the next.
+        """
+        if not self.settings.freeze_gc:
+            return
+        t0 = time.perf_counter()
+        gc.unfreeze()
+        gc.collect()
+        gc.freeze()
+        ms = (time.perf_counter() - t0) * 1e3
+        log.debug("heap settled in %.0f ms (%d objects frozen)", ms, gc.get_freeze_count())
+
     def _prepare(self, attempt: int) -> np.ndarray:
-        """Reset the simulated world and capture the tactile baseline with the fingers free."""
+        """Reset the simulated world, settle the heap and capture the tactile baseline with the fingers free."""
+        self._settle_heap()
         sim = self.rig.sim
         if sim is not None:
             sim.reset_episode(seed=self.settings.seed + attempt)
