@@ -1,9 +1,14 @@
-"""Recording benchmark: the 10 Hz synchronizer on the simulated rig (or the wire fakes) while episodes are saved.
+"""Recording benchmark: the 10 Hz synchronizer on the simulated rig and on the wire fakes while episodes are saved.
 
-Records back-to-back episodes for three minutes (20 s with --quick) through the real session, writer
-thread included, then runs lerobot-record's pacing (sleep what is left of the period after each iteration,
-stop on elapsed time) on the same streams for comparison. Prints tick lateness p50/p99/max, sample ages per
-stream, frames per episode against fps x duration, commit time per episode, and CPU use.
+Records back-to-back episodes through the real session, writer thread included: three minutes on the
+simulated rig (the simulated world and the three fakes run inside the recorder's process), then one
+minute on the `fake` rig (the wire-level fakes without the world: closer to a real rig, whose devices are
+not in the process). During each pass a bare 10 Hz deadline loop at the tick's priority runs in an
+otherwise idle process (the "host floor": on a shared VM the host pauses the guest for milliseconds, and
+no process can be more punctual than that). Then lerobot-record's pacing (sleep what is left of the
+period after each iteration, stop on elapsed time) runs on the same streams for comparison. Prints tick
+lateness p50/p99/max, sample ages per stream, frames per episode against fps x duration, commit time per
+episode, and CPU use. --quick: 20 s and 10 s passes.
 """
 
 from __future__ import annotations
@@ -22,41 +27,38 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from _common import HostFloor, parse_args, report
 
+FPS = 10
+
 
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
 
 
-def main() -> int:
-    args = parse_args(__doc__.splitlines()[0])
+def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: float = 0.0) -> dict:
+    """Record total_s of back-to-back episodes on `backend`; with compare_s, then the relative-sleep loop."""
     from tasa_data.datasets.tasks import get_task
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
     from tasa_data.recorders.episode import EpisodeBuffer
-    from tasa_data.recorders.rig import Rig, RigConfig, simrig_class
+    from tasa_data.recorders.rig import Rig, RigConfig
     from tasa_data.recorders.session import RecordingSession, SessionSettings
     from tasa_data.recorders.sync import relative_sleep_run
 
-    backend = "fake" if simrig_class() is None else "sim"
-    total_s = 20.0 if args.quick else 180.0
-    episode_s = 10.0 if args.quick else 20.0
-    fps = 10
-    frames = int(episode_s * fps)
+    frames = int(episode_s * FPS)
     n_episodes = int(total_s // episode_s)
     task = get_task("self_touch")
-    lateness, ages, lengths = [], {}, []
+    lateness, ages, lengths, fifo = [], {}, [], []
+    rel = None
     with tempfile.TemporaryDirectory() as tmp:
         # Open the writer first, as tasa-record does: its imports (torch, datasets) hold the GIL for a while.
-        writer = DatasetWriter(Path(tmp) / "bench", task.name, fps=fps, rig=backend).open()
+        writer = DatasetWriter(Path(tmp) / "bench", task.name, fps=FPS, rig=backend).open()
         rig = Rig(RigConfig().with_backend(backend), task=task.name).connect()
         settings = SessionSettings(episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9)
         control = HeadlessControl(printer=lambda m: None)
         wall0, cpu0 = time.monotonic(), _cpu_s()
-        # A bare 10 Hz deadline loop in an otherwise idle process, at the tick thread's priority: the machine's floor.
-        floor = HostFloor(period_s=1.0 / fps, realtime_priority=settings.realtime_priority).__enter__()
-        fifo = []
-        with AsyncEpisodeWriter(writer) as aw:
+        floor = HostFloor(period_s=1.0 / FPS, realtime_priority=settings.realtime_priority)
+        with floor, AsyncEpisodeWriter(writer) as aw:
             session = RecordingSession(rig, aw, task, {}, settings, control)
             orig_record = session.record_episode
 
@@ -80,55 +82,80 @@ def main() -> int:
             session.record_episode = record_episode
             results = session.run()
             aw.flush()
-        floor.__exit__(None, None, None)
-        host = floor.result()
         wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0
-        commits = list(writer.commit_seconds)
-        late_ticks = sum(r.sync.get("late_ticks", 0) for r in results)
-        missed = sum(r.sync.get("missed_ticks", 0) for r in results)
-
-        # lerobot-record's pacing on the same streams, same per-frame work (the buffer append).
-        cmp_s = 10.0 if args.quick else 30.0
-        buf = EpisodeBuffer(rig.profile, int(cmp_s * fps) + 10)
-        rel = relative_sleep_run(rig.streams(), fps, cmp_s, on_tick=lambda t: buf.append(t))
+        if compare_s:
+            # lerobot-record's pacing on the same streams, same per-frame work (the buffer append).
+            buf = EpisodeBuffer(rig.profile, int(compare_s * FPS) + 10)
+            rel = relative_sleep_run(rig.streams(), FPS, compare_s, on_tick=lambda t: buf.append(t))
         rig.disconnect()
+    return {
+        "backend": backend,
+        "asked": n_episodes,
+        "frames": frames,
+        "results": results,
+        "lengths": lengths,
+        "late": np.concatenate(lateness) / 1e6 if lateness else np.zeros(1),
+        "ages": {k: np.concatenate(v) / 1e6 for k, v in ages.items()},
+        "fifo": settings.realtime_priority if fifo and all(fifo) else 0,
+        "commits": list(writer.commit_seconds),
+        "cpu_pct": 100.0 * cpu / wall,
+        "floor": floor.result(),
+        "rel": rel,
+    }
 
-    late = np.concatenate(lateness) / 1e6 if lateness else np.zeros(1)
-    rel_late = rel.lateness_ns[: rel.ticks] / 1e6
+
+def _pass_figures(p: dict, tag: str) -> list[tuple]:
+    late, host, res = p["late"], p["floor"], p["results"]
+    lengths, frames = p["lengths"], p["frames"]
+    p99 = float(np.percentile(late, 99))
     figures = [
-        ("rig backend", backend, "", ""),
-        ("episodes saved", len(lengths), "", f"{n_episodes} asked"),
-        ("faulted attempts", sum(r.status == "faulted" for r in results), "", "0"),
-        ("frames per episode (min)", int(min(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
-        ("frames per episode (max)", int(max(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
-        ("tick thread SCHED_FIFO priority", settings.realtime_priority if all(fifo) and fifo else 0, "", "0: normal"),
-        ("tick lateness p50", float(np.percentile(late, 50)), "ms", ""),
-        ("tick lateness p99", float(np.percentile(late, 99)), "ms", "< 2 ms"),
-        ("tick lateness max", float(late.max()), "ms", ""),
-        ("ticks over 2 ms late", 100.0 * float((late > 2.0).mean()), "%", "under 1 % for p99 < 2 ms"),
-        ("late ticks (> 5 ms)", int(late_ticks), "ticks", ""),
-        ("missed ticks (>= 1 period)", int(missed), "ticks", "0"),
+        (f"episodes saved ({tag})", len(lengths), "", f"{p['asked']} asked"),
+        (f"faulted attempts ({tag})", sum(r.status == "faulted" for r in res), "", "0"),
+        (f"frames per episode min ({tag})", int(min(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
+        (f"frames per episode max ({tag})", int(max(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
+        (f"tick thread SCHED_FIFO priority ({tag})", p["fifo"], "", "0: normal"),
+        (f"tick lateness p50 ({tag})", float(np.percentile(late, 50)), "ms", ""),
+        (f"tick lateness p99 ({tag})", p99, "ms", "< 2 ms"),
+        (f"tick lateness max ({tag})", float(late.max()), "ms", ""),
+        (f"ticks over 2 ms late ({tag})", 100.0 * float((late > 2.0).mean()), "%", "under 1 % for p99 < 2 ms"),
+        (f"missed ticks, >= 1 period ({tag})", sum(r.sync.get("missed_ticks", 0) for r in res), "ticks", "0"),
+        (f"host floor lateness p99 ({tag})", host["p99_ms"], "ms", "bare 10 Hz loop, same pass"),
+        (f"host floor lateness max ({tag})", host["max_ms"], "ms", ""),
+        (f"host floor wake-ups over 2 ms late ({tag})", host["late_2ms_pct"], "%", "the VM's own stalls"),
+        (f"tick p99 / host floor p99 ({tag})", p99 / max(host["p99_ms"], 1e-9), "x", "same pass"),
+        (f"CPU use while recording ({tag})", p["cpu_pct"], "% of one core", ""),
     ]
-    figures += [
-        ("host floor: bare 10 Hz loop lateness p50", host["p50_ms"], "ms", "idle process, same run"),
-        ("host floor: lateness p99", host["p99_ms"], "ms", ""),
-        ("host floor: lateness max", host["max_ms"], "ms", ""),
-        ("host floor: wake-ups over 2 ms late", host["late_2ms_pct"], "%", "the VM's own stalls"),
-        ("tick p99 / host floor p99", float(np.percentile(late, 99)) / max(host["p99_ms"], 1e-9), "x", "same run"),
-    ]
-    for k, parts in ages.items():
-        a = np.concatenate(parts) / 1e6
-        figures.append((f"sample age {k} p50", float(np.percentile(a, 50)), "ms", ""))
-        figures.append((f"sample age {k} p99", float(np.percentile(a, 99)), "ms", ""))
+    return figures
+
+
+def main() -> int:
+    args = parse_args(__doc__.splitlines()[0])
+    from tasa_data.recorders.rig import simrig_class
+
+    episode_s = 10.0 if args.quick else 20.0
+    passes = []
+    if simrig_class() is not None:
+        passes.append(("sim", _record_pass("sim", 20.0 if args.quick else 180.0, episode_s)))
+    compare_s = 10.0 if args.quick else 30.0
+    passes.append(("fake", _record_pass("fake", 10.0 if args.quick else 60.0, episode_s, compare_s=compare_s)))
+    figures: list[tuple] = []
+    for tag, p in passes:
+        figures += _pass_figures(p, tag)
+    main_tag, main_pass = passes[0]
+    for k, a in main_pass["ages"].items():
+        figures.append((f"sample age {k} p50 ({main_tag})", float(np.percentile(a, 50)), "ms", ""))
+        figures.append((f"sample age {k} p99 ({main_tag})", float(np.percentile(a, 99)), "ms", ""))
+    commits = main_pass["commits"]
+    rel = passes[-1][1]["rel"]
+    rel_late = rel.lateness_ns[: rel.ticks] / 1e6
     figures += [
         ("episode commit (writer thread) median", float(np.median(commits)) if commits else 0.0, "s", ""),
         ("episode commit max", float(max(commits)) if commits else 0.0, "s", ""),
-        ("CPU use while recording", 100.0 * cpu / wall, "% of one core", ""),
-        (f"relative-sleep loop frames in {cmp_s:g} s", int(rel.ticks), "frames", f"{int(cmp_s * fps)} ideal"),
+        (f"relative-sleep loop frames in {compare_s:g} s", int(rel.ticks), "frames", f"{int(compare_s * FPS)} ideal"),
         ("relative-sleep drift from the 10 Hz grid (end)", float(rel_late[-1]) if rel_late.size else 0.0, "ms", ""),
         (
             "absolute-deadline frames / relative-sleep frames (per s)",
-            (fps if lengths else 0.0) / max(rel.ticks / cmp_s, 1e-9),
+            FPS / max(rel.ticks / compare_s, 1e-9),
             "ratio",
             ">= 1",
         ),
