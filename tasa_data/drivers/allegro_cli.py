@@ -21,6 +21,8 @@ from tasa_data.drivers.allegro import AllegroConfig, AllegroError, AllegroHand, 
 from tasa_data.drivers.allegro_process import make_allegro_hand
 from tasa_data.hand import ALLEGRO_FINGERS, JOINTS_PER_FINGER, HandProfile
 
+SIMULATED_WATCHDOG_S = 0.25
+
 
 @dataclass
 class AllegroCliConfig:
@@ -96,7 +98,9 @@ def _driver_config(cfg: AllegroCliConfig) -> AllegroConfig:
         handedness=cfg.handedness,
         kp=cfg.kp,
         kd=cfg.kd,
-        watchdog_s=cfg.watchdog_s,
+        # The simulated hand is a Python thread on this host: a loaded machine can pause it for tens of ms,
+        # which a real hand never does, so --simulate widens the watchdog (as the fake and sim rigs do).
+        watchdog_s=max(cfg.watchdog_s, SIMULATED_WATCHDOG_S) if cfg.simulate else cfg.watchdog_s,
         connect_timeout_s=cfg.connect_timeout_s,
     )
 
