@@ -76,6 +76,7 @@ class HostFloor:
             "max_ms": float(a.max()) if a.size else 0.0,
             "stalled_pct": 100.0 * float(a[a > 2.0].sum()) / total_ms,
             "late_2ms_pct": 100.0 * float((a > 2.0).mean()) if a.size else 0.0,
+            "missed_periods": int((a >= self.period_s * 1e3).sum()),
             "wakeups": int(a.size),
         }
 

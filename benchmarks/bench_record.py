@@ -122,6 +122,7 @@ def _pass_figures(p: dict, tag: str) -> list[tuple]:
         (f"host floor lateness p99 ({tag})", host["p99_ms"], "ms", "bare 10 Hz loop, same pass"),
         (f"host floor lateness max ({tag})", host["max_ms"], "ms", ""),
         (f"host floor wake-ups over 2 ms late ({tag})", host["late_2ms_pct"], "%", "the VM's own stalls"),
+        (f"host floor wake-ups >= 1 period late ({tag})", host["missed_periods"], "ticks", "missed by the bare loop"),
         (f"tick p99 / host floor p99 ({tag})", p99 / max(host["p99_ms"], 1e-9), "x", "same pass"),
         (f"CPU use while recording ({tag})", p["cpu_pct"], "% of one core", ""),
     ]
