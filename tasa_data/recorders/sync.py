@@ -11,6 +11,7 @@ error, ends the run with a fault naming it. The thread never touches disk or log
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -142,7 +143,9 @@ class Synchronizer:
     fps: tick rate. on_tick: called on the tick thread with each `Tick` (keep it short; no disk).
     late_after_s: lateness above which a tick counts as late (a tick a whole period late counts as missed).
     fault_after_s: how long a stream may stay stale (or silent) before the run stops with a fault.
-    spin_s: the last part of each wait is spent spinning instead of sleeping (sleep overshoot, GIL hand-over).
+    spin_s: the last part of each wait is spent spinning instead of sleeping. None (default): Python's GIL
+        switch interval + 1 ms (at most a quarter period). A thread that wakes while another holds the GIL
+        gets it only after up to one switch interval, so waking that much early is what makes the deadline.
     """
 
     def __init__(
@@ -153,7 +156,7 @@ class Synchronizer:
         *,
         late_after_s: float = 0.005,
         fault_after_s: float | Mapping[str, float] = 0.5,
-        spin_s: float = 0.002,
+        spin_s: float | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
         realtime_priority: int = 0,
     ) -> None:
@@ -171,6 +174,10 @@ class Synchronizer:
             self._fault_after_ns = {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
         else:
             self._fault_after_ns = {s.name: int(float(fault_after_s) * NS) for s in streams}
+        if spin_s is None:
+            spin_s = min(sys.getswitchinterval() + 0.001, 0.25 / self.fps)
+        if not 0 <= spin_s < 1.0 / self.fps:
+            raise ValueError(f"spin_s must be in [0, one period), got {spin_s}")
         self.spin_ns = int(spin_s * NS)
         self.clock = clock
         self._stop = threading.Event()
@@ -219,8 +226,9 @@ class Synchronizer:
         if remaining > self.spin_ns:
             self._stop.wait((remaining - self.spin_ns) / NS)
         # Wake spin_s early and spin to the deadline holding the GIL: the wake-up's overshoot and the wait for
-        # the GIL (up to the switch interval behind a busy thread) are then paid before the deadline, not after.
-        # (Yielding in this loop would hand the GIL back each time and pay the wait again.)
+        # the GIL (up to one switch interval behind a busy thread) are then paid before the deadline, not after.
+        # Other threads force the GIL back only after waiting a whole switch interval themselves, longer than
+        # what is left of the spin by then. (Yielding in this loop would hand the GIL back each time.)
         clock, stop = self.clock, self._stop
         while clock() < deadline_ns:
             if stop.is_set():
