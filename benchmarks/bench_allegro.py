@@ -191,7 +191,7 @@ def main() -> int:
         ("rx delay p99 (loaded, PD process)", ext["rx_p99"], "us", "hand send -> PD loop"),
         ("incomplete cycles (loaded, PD process)", ext["incomplete"], "cycles", "0"),
         ("hand sets sent late (loaded, PD process)", ext["sim_late_sets"], "sets", "simulated hand caught up"),
-        ("hand periods skipped (loaded, PD process)", ext["sim_late"], "periods", "backlog over 64 sets"),
+        ("hand periods skipped (loaded, PD process)", ext["sim_late"], "periods", "backlog over 32 sets"),
         ("SCHED_FIFO applied (PD process)", int(ext["realtime"]), "bool", "needs root or CAP_SYS_NICE"),
         ("host floor: 1 ms sleep lateness p99", host["p99_ms"], "ms", "idle probe process, same phase"),
         ("host floor: lateness max", host["max_ms"], "ms", ""),

@@ -11,7 +11,6 @@ error, ends the run with a fault naming it. The thread never touches disk or log
 from __future__ import annotations
 
 import os
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -143,9 +142,9 @@ class Synchronizer:
     fps: tick rate. on_tick: called on the tick thread with each `Tick` (keep it short; no disk).
     late_after_s: lateness above which a tick counts as late (a tick a whole period late counts as missed).
     fault_after_s: how long a stream may stay stale (or silent) before the run stops with a fault.
-    spin_s: the last part of each wait is spent spinning instead of sleeping. None (default): Python's GIL
-        switch interval + 1 ms (at most a quarter period). A thread that wakes while another holds the GIL
-        gets it only after up to one switch interval, so waking that much early is what makes the deadline.
+    spin_s: the last part of each wait is spent spinning, holding the GIL, instead of sleeping (sleep overshoot,
+        GIL hand-over). Longer spins help behind a CPU-bound thread (docs/recording.md) but starved the
+        simulated rig's threads in full runs, so the default stays 2 ms.
     """
 
     def __init__(
@@ -156,7 +155,7 @@ class Synchronizer:
         *,
         late_after_s: float = 0.005,
         fault_after_s: float | Mapping[str, float] = 0.5,
-        spin_s: float | None = None,
+        spin_s: float = 0.002,
         clock: Callable[[], int] = time.monotonic_ns,
         realtime_priority: int = 0,
     ) -> None:
@@ -174,8 +173,6 @@ class Synchronizer:
             self._fault_after_ns = {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
         else:
             self._fault_after_ns = {s.name: int(float(fault_after_s) * NS) for s in streams}
-        if spin_s is None:
-            spin_s = min(sys.getswitchinterval() + 0.001, 0.25 / self.fps)
         if not 0 <= spin_s < 1.0 / self.fps:
             raise ValueError(f"spin_s must be in [0, one period), got {spin_s}")
         self.spin_ns = int(spin_s * NS)

@@ -78,7 +78,7 @@ class SimulatedAllegro:
         drop_rate: float = 0.0,
         seed: int = 0,
         log_maxlen: int = 200_000,
-        max_backlog_sets: int = 64,
+        max_backlog_sets: int = 32,
         bus: can.BusABC | None = None,
     ):
         self.channel = channel

@@ -7,8 +7,8 @@ classic CAN frames over a Unix SOCK_SEQPACKET socket instead: the hand's end lis
 One packet is one frame, so frames are never split or merged, and the kernel queues a few hundred of them
 while a process is not running, as a CAN adapter's receive queue does. A driver that restarts simply
 connects again: the newer connection replaces the old one. Sends never block: a frame that finds the queue
-full for longer than `send_wait_s`, or no peer at all, is dropped and counted (`frames_dropped`), as on a bus
-with an overflowing or absent receiver.
+full (at once by default; `send_wait_s` > 0 waits that long first), or no peer at all, is dropped and
+counted (`frames_dropped`), as on a bus with an overflowing or absent receiver.
 
 It is registered with python-can as the `tasa_link` interface (an entry point in pyproject.toml), so
 `can.Bus(interface="tasa_link", channel=..., peer=...)` builds it by name in any process.
@@ -46,7 +46,7 @@ def link_pair(directory: str | os.PathLike[str]) -> tuple[str, str]:
 class CanLinkBus(can.BusABC):
     """One end of a CAN link: without `peer` it listens on `channel` (the hand), with `peer` it connects to it."""
 
-    def __init__(self, channel: str, peer: str | None = None, send_wait_s: float = 0.005, **kwargs: object) -> None:
+    def __init__(self, channel: str, peer: str | None = None, send_wait_s: float = 0.0, **kwargs: object) -> None:
         self._own = str(channel)
         self._peer = None if peer in (None, "") else str(peer)
         self.send_wait_s = float(send_wait_s)
