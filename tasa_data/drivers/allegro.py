@@ -225,6 +225,7 @@ class AllegroHand:
         self._started_ns = 0
         self._atexit_ref: object | None = None
         self._prev_switch_interval: float | None = None
+        self.realtime_applied = False  # SCHED_FIFO granted to the PD thread (set when it starts)
 
     # ----- configuration -----
     def _validate(self) -> None:
@@ -548,7 +549,7 @@ class AllegroHand:
         out: dict = {
             "connected": self._connected,
             "pd_isolation": "thread",
-            "realtime": getattr(self, "realtime_applied", False),
+            "realtime": self.realtime_applied,
             "cycles": n,
             "rate_hz": 0.0,
             "age_s": None if snap is None else (now - snap[3]) / 1e9,

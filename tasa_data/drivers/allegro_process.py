@@ -225,8 +225,6 @@ def _child_main(conn: Connection) -> None:
                     conn.send(("ok", None))
                     break
                 conn.send(_serve(hand, req))
-            if hand.error() is not None and block.ints[_STATUS] == 0:
-                block.ints[_STATUS] = 1
             if os.getppid() != parent_pid:
                 log.error("the process driving the Allegro hand exited: turning the hand off")
                 break

@@ -34,25 +34,25 @@ class CameraConfig:
     """A camera recorded with the episodes (the `devices.camera.config` section of a rig file)."""
 
     # Name of the video feature: observation.images.<name>.
-    name: str = "front"
+    name: str = CameraSpec.name
     # OpenCV camera index (0, 1, ...) or device path (/dev/video0, /dev/v4l/by-id/...).
     index_or_path: int | str = 0
     # Capture rate asked of the camera (Hz); each 10 Hz tick keeps the newest frame.
     fps: int = 30
     # Frame size (pixels). 320x240 costs 230 kB per recorded frame in the crash journal (see docs/recording.md).
-    width: int = 320
-    height: int = 240
+    width: int = CameraSpec.width
+    height: int = CameraSpec.height
     # Capture format asked of the camera, e.g. MJPG for USB cameras that only reach 30 fps compressed.
     fourcc: str | None = None
     # Seconds of frames read at connect before recording may start (auto exposure settles).
     warmup_s: float = 1.0
     # Video encoder: h264 is fast on a small CPU; libsvtav1 is lerobot's default (smaller files, slower).
-    codec: str = "h264"
+    codec: str = CameraSpec.codec
     # Encoder quality (lower: better and bigger) and speed preset; None leaves the codec's default.
-    crf: int | None = 23
-    preset: str | None = "veryfast"
+    crf: int | None = CameraSpec.crf
+    preset: str | None = CameraSpec.preset
     # Keyframe interval (frames); lerobot's default 2 keeps random access to any frame fast.
-    gop: int | None = 2
+    gop: int | None = CameraSpec.gop
     # A camera that delivers no frame for this long reports an error (s).
     read_timeout_s: float = 2.0
 
