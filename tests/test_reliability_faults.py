@@ -61,7 +61,8 @@ def test_faults_on_the_simulated_rig_are_detected_and_handled(tmp_path):
         faults.inject("xela_stall", duration_s=2.0)
         assert wait_for(lambda: any(r.status == "faulted" for r in session.results[n_results:]), 90)
         faulted = next(r for r in session.results[n_results:] if r.status == "faulted")
-        assert "tactile" in faulted.reason
+        # The stall stops the episode in progress, or, when it lands in the next baseline capture, that attempt.
+        assert "tactile" in faulted.reason or "no XELA frames" in faulted.reason, faulted.reason
 
         # ...and recording resumes once the sensor is back.
         saved = len(keeping.kept)
