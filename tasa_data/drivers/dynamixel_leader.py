@@ -629,7 +629,8 @@ class DynamixelLeader:
             "port": self.port_name,
             "baudrate": self._baudrate,
             "connected": self.connected,
-            "reading": self._thread is not None and self._thread.is_alive(),
+            # a fatal error means the reader is done even while its thread is still unwinding
+            "reading": self._error is None and self._thread is not None and self._thread.is_alive(),
             "rate_hz": rate,
             "age_s": None if sample is None else max(0.0, now_s - sample.timestamp_ns * 1e-9),
             "seq": 0 if sample is None else sample.seq,
