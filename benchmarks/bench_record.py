@@ -1,22 +1,27 @@
 """Recording benchmark: the 10 Hz synchronizer on the simulated rig and on the wire fakes while episodes are saved.
 
-Records back-to-back episodes through the real session, writer thread included: three minutes on the
-simulated rig (the simulated world and the three fakes run inside the recorder's process), then one
-minute on the `fake` rig (the wire-level fakes without the world: closer to a real rig, whose devices are
-not in the process). During each pass a bare 10 Hz deadline loop at the tick's priority runs in an
-otherwise idle process (the "host floor": on a shared VM the host pauses the guest for milliseconds, and
-no process can be more punctual than that). Then lerobot-record's pacing (sleep what is left of the
-period after each iteration, stop on elapsed time) runs on the same streams for comparison. Prints tick
-lateness p50/p99/max, sample ages per stream, frames per episode against fps x duration, commit time per
-episode, and CPU use. --quick: 20 s and 10 s passes.
+Records back-to-back episodes through the real session, writer thread included: four minutes on the
+simulated rig (the simulated world and the three fakes run inside the recorder's process), then two
+minutes on the `fake` rig (the wire-level fakes without the world: closer to a real rig, whose devices are
+not in the process), then two minutes on the `fake` rig while a thread of the recorder holds the GIL for
+tens of ms five times a second (`GilHog`). Episodes alternate where the 10 Hz clock runs: in the tick
+process (the default, with its 2 ms spin before each deadline and with a 10 ms one) and on a thread of the
+recorder, so they are compared in the same minutes. During each pass a bare 10 Hz deadline loop at the
+tick's priority runs in an otherwise idle process (the "host floor": on a shared VM the host pauses the
+guest for milliseconds, and no process can be more punctual than that). Then lerobot-record's pacing (sleep
+what is left of the period after each iteration, stop on elapsed time) runs on the same streams for
+comparison. Prints tick lateness p50/p99/max, sample ages per stream, frames per episode against
+fps x duration, commit time per episode, and CPU use. --quick: 30 s passes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -28,6 +33,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from _common import HostFloor, parse_args, report
 
 FPS = 10
+# Where the 10 Hz clock runs and how long it spins before each deadline, alternated episode by episode.
+MODES = {"process": ("process", 0.002), "process, 10 ms spin": ("process", 0.010), "thread": ("thread", 0.002)}
 
 
 def _cpu_s() -> float:
@@ -35,8 +42,38 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: float = 0.0) -> dict:
-    """Record total_s of back-to-back episodes on `backend`; with compare_s, then the relative-sleep loop."""
+class GilHog:
+    """A thread of the recorder that holds the GIL for tens of ms at a time, five times a second: what a plot,
+    a big JSON or Arrow conversion, or a user's callback does to every other thread of the process. Sorting a
+    list of floats runs in C without ever giving the GIL up."""
+
+    def __init__(self, n: int = 300_000, every_s: float = 0.2) -> None:
+        import random
+
+        self.data = [random.random() for _ in range(n)]
+        self.every_s = every_s
+        self.stop = threading.Event()
+        self.held_ms: list[float] = []
+        self._thread = threading.Thread(target=self._run, name="gil-hog", daemon=True)
+
+    def _run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            t = time.perf_counter()
+            sorted(self.data)
+            self.held_ms.append((time.perf_counter() - t) * 1e3)
+
+    def __enter__(self) -> GilHog:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self._thread.join()
+
+
+def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: float = 0.0, hog: bool = False) -> dict:
+    """Record total_s of back-to-back episodes on `backend`; with compare_s, then the relative-sleep loop; with
+    hog, while a `GilHog` runs."""
     from tasa_data.datasets.tasks import get_task
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
@@ -49,7 +86,11 @@ def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: floa
     n_episodes = int(total_s // episode_s)
     task = get_task("self_touch")
     lateness, ages, lengths, fifo = [], {}, [], []
+    by_mode: dict[str, list[np.ndarray]] = {m: [] for m in MODES}
+    ages_by_mode: dict[str, dict[str, list[np.ndarray]]] = {m: {} for m in MODES}
+    missed_by_mode = dict.fromkeys(MODES, 0)
     rel = None
+    gil_hog = GilHog() if hog else contextlib.nullcontext()
     with tempfile.TemporaryDirectory() as tmp:
         # Open the writer first, as tasa-record does: its imports (torch, datasets) hold the GIL for a while.
         writer = DatasetWriter(Path(tmp) / "bench", task.name, fps=FPS, rig=backend).open()
@@ -58,12 +99,14 @@ def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: floa
         control = HeadlessControl(printer=lambda m: None)
         wall0, cpu0 = time.monotonic(), _cpu_s()
         floor = HostFloor(period_s=1.0 / FPS, realtime_priority=settings.realtime_priority)
-        with floor, AsyncEpisodeWriter(writer) as aw:
+        with floor, gil_hog, AsyncEpisodeWriter(writer) as aw:
             session = RecordingSession(rig, aw, task, {}, settings, control)
             orig_record = session.record_episode
 
             def record_episode(attempt, saved):
                 session._sync = None
+                mode = list(MODES)[attempt % len(MODES)]
+                session.settings.tick_isolation, session.settings.tick_spin_s = MODES[mode]
                 result = orig_record(attempt, saved)
                 if session._sync is None:
                     print(f"attempt {attempt} did not start: {result.reason}", file=sys.stderr)
@@ -71,8 +114,11 @@ def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: floa
                 st = session._sync.stats
                 fifo.append(session._sync.priority_applied)
                 lateness.append(st.lateness_ns[: st.ticks].copy())
+                by_mode[mode].append(st.lateness_ns[: st.ticks].copy())
+                missed_by_mode[mode] += st.missed_ticks
                 for k, a in st.ages_ns.items():
                     ages.setdefault(k, []).append(a[: st.ticks].copy())
+                    ages_by_mode[mode].setdefault(k, []).append(a[: st.ticks].copy())
                 if result.status == "saved":
                     lengths.append(result.frames)
                 else:
@@ -101,6 +147,10 @@ def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: floa
         "cpu_pct": 100.0 * cpu / wall,
         "floor": floor.result(),
         "rel": rel,
+        "by_mode": {m: np.concatenate(v) / 1e6 if v else np.zeros(0) for m, v in by_mode.items()},
+        "missed_by_mode": missed_by_mode,
+        "ages_by_mode": {m: {k: np.concatenate(v) / 1e6 for k, v in d.items()} for m, d in ages_by_mode.items()},
+        "hog_ms": list(gil_hog.held_ms) if hog else [],
     }
 
 
@@ -124,6 +174,22 @@ def _pass_figures(p: dict, tag: str) -> list[tuple]:
         (f"host floor wake-ups over 2 ms late ({tag})", host["late_2ms_pct"], "%", "the VM's own stalls"),
         (f"host floor wake-ups >= 1 period late ({tag})", host["missed_periods"], "ticks", "missed by the bare loop"),
         (f"tick p99 / host floor p99 ({tag})", p99 / max(host["p99_ms"], 1e-9), "x", "same pass"),
+    ]
+    for mode, a in p["by_mode"].items():
+        if not a.size:
+            continue
+        figures += [
+            (f"  tick in a {mode}: p99 ({tag})", float(np.percentile(a, 99)), "ms", f"{a.size} ticks"),
+            (f"  tick in a {mode}: over 2 ms late ({tag})", 100.0 * float((a > 2.0).mean()), "%", ""),
+            (f"  tick in a {mode}: max ({tag})", float(a.max()), "ms", ""),
+            (f"  tick in a {mode}: missed ({tag})", p["missed_by_mode"][mode], "ticks", "0"),
+        ]
+        for stream, ages in p["ages_by_mode"][mode].items():
+            figures.append((f"  tick in a {mode}: {stream} age p99 ({tag})", float(np.percentile(ages, 99)), "ms", ""))
+    if p["hog_ms"]:
+        h = p["hog_ms"]
+        figures.append((f"GIL held by the hog, median ({tag})", float(np.median(h)), "ms", f"{len(h)} times"))
+    figures += [
         (f"CPU use while recording ({tag})", p["cpu_pct"], "% of one core", ""),
     ]
     return figures
@@ -136,9 +202,10 @@ def main() -> int:
     episode_s = 10.0 if args.quick else 20.0
     passes = []
     if simrig_class() is not None:
-        passes.append(("sim", _record_pass("sim", 20.0 if args.quick else 180.0, episode_s)))
+        passes.append(("sim", _record_pass("sim", 30.0 if args.quick else 240.0, episode_s)))
     compare_s = 10.0 if args.quick else 30.0
-    passes.append(("fake", _record_pass("fake", 10.0 if args.quick else 60.0, episode_s, compare_s=compare_s)))
+    passes.append(("fake", _record_pass("fake", 30.0 if args.quick else 120.0, episode_s, compare_s=compare_s)))
+    passes.append(("fake+hog", _record_pass("fake", 30.0 if args.quick else 120.0, episode_s, hog=True)))
     figures: list[tuple] = []
     for tag, p in passes:
         figures += _pass_figures(p, tag)
@@ -147,7 +214,7 @@ def main() -> int:
         figures.append((f"sample age {k} p50 ({main_tag})", float(np.percentile(a, 50)), "ms", ""))
         figures.append((f"sample age {k} p99 ({main_tag})", float(np.percentile(a, 99)), "ms", ""))
     commits = main_pass["commits"]
-    rel = passes[-1][1]["rel"]
+    rel = next(p["rel"] for _, p in passes if p["rel"] is not None)
     rel_late = rel.lateness_ns[: rel.ticks] / 1e6
     figures += [
         ("episode commit (writer thread) median", float(np.median(commits)) if commits else 0.0, "s", ""),

@@ -20,18 +20,14 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import mmap
 import os
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from multiprocessing.connection import Connection
-
-import numpy as np
 
 from tasa_data.drivers import allegro as _allegro
 from tasa_data.drivers.allegro import (
@@ -43,17 +39,27 @@ from tasa_data.drivers.allegro import (
     AllegroError,
     AllegroHand,
 )
+from tasa_data.drivers.allegro_shm import (
+    _PWM,
+    _Q,
+    _QD,
+    _ST_CYCLE,
+    _ST_SEQ,
+    _ST_T,
+    _STATUS,
+    _TGT,
+    _TGT_SEQ,
+    _TGT_T,
+    _TIF,
+    SharedStateView,
+    _Block,
+)
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
-__all__ = ["AllegroHandProcess", "make_allegro_hand", "resolve_isolation"]
+__all__ = ["AllegroHandProcess", "SharedStateView", "make_allegro_hand", "resolve_isolation"]
 
 log = logging.getLogger(__name__)
 
-# int64 slots of the shared block
-_TGT_SEQ, _TGT_T, _ST_SEQ, _ST_T, _ST_CYCLE, _STATUS, _N_INTS = 0, 1, 2, 3, 4, 5, 8
-# float64 vectors after the ints, each n joints long: target set by the caller, then the state
-_TGT, _Q, _QD, _PWM, _TIF, _N_VECS = 0, 1, 2, 3, 4, 5
-_INT_BYTES = _N_INTS * 8
 # Time for the child to start (a fresh interpreter imports numpy and python-can) before the hand's own timeouts.
 _SPAWN_TIMEOUT_S = 30.0
 _REQUEST_TIMEOUT_S = 5.0
@@ -88,39 +94,6 @@ def make_allegro_hand(
     if resolve_isolation(config, bus) == "process":
         return AllegroHandProcess(config, profile=profile)
     return AllegroHand(config, bus=bus, profile=profile)  # type: ignore[arg-type]
-
-
-class _Block:
-    """The shared memory: a small file in /dev/shm mapped by both processes; int64 slots, float64 vectors."""
-
-    def __init__(self, path: str, n: int, create: bool = False) -> None:
-        self.path, self.n = path, n
-        size = _INT_BYTES + _N_VECS * n * 8
-        fd = os.open(path, os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0), 0o600)
-        try:
-            if create:
-                os.ftruncate(fd, size)
-            self._mm = mmap.mmap(fd, size)
-        finally:
-            os.close(fd)
-        self.ints = np.ndarray((_N_INTS,), dtype=np.int64, buffer=self._mm)
-        vecs = np.ndarray((_N_VECS * n,), dtype=np.float64, buffer=self._mm, offset=_INT_BYTES)
-        self.vec = [vecs[i * n : (i + 1) * n] for i in range(_N_VECS)]
-
-    @staticmethod
-    def new_path() -> str:
-        base = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
-        return os.path.join(base, f"tasa-allegro-{os.getpid()}-{time.monotonic_ns()}")
-
-    def close(self, unlink: bool = False) -> None:
-        # The numpy views must go before the mapping can be closed.
-        self.ints = None  # type: ignore[assignment]
-        self.vec = []
-        with contextlib.suppress(BufferError, ValueError):
-            self._mm.close()
-        if unlink:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self.path)
 
 
 def _error_from(name: str, message: str) -> AllegroError:
@@ -323,6 +296,12 @@ class AllegroHandProcess(AllegroHand):
     @_snapshot.setter
     def _snapshot(self, value: tuple | None) -> None:
         self._snap_cache = value
+
+    def shared_state(self) -> dict | None:
+        """How another process reads this hand's latest state (`SharedStateView`, started with this `fd` in its
+        `pass_fds`); None while disconnected."""
+        b = self._block
+        return None if b is None or b.fd is None else {"fd": b.fd, "n": b.n}
 
     # ----- lifecycle -----
     def connect(self) -> None:

@@ -14,6 +14,11 @@ owner: `error()` returns the fatal error (also in `health()["error"]`), `latest(
 `follower_targets()` keep returning the last sample (its age grows), and `check()` raises the error
 for callers that prefer an exception.
 
+Sample listeners (`add_sample_listener`) are called on `leader-reader` with each new sample, in order,
+right after it is published (e.g. to copy it into shared memory for a tick process). A listener that
+raises is counted (`health()["listener_errors"]`, first message in `health()["listener_error"]`,
+logged once) and never stops the reader.
+
 Transport seam: any object with pyserial's `read`, `write`, `in_waiting`, `reset_input_buffer` and
 `close` (`serial=`), injected into the SDK's PortHandler; a real `serial.Serial` on `config.port`
 otherwise. Facts: ../shared/reference/hardware.md section 2.
@@ -26,6 +31,7 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -245,6 +251,12 @@ class DynamixelLeader:
         self._stop = threading.Event()
         self.models: dict[int, int] = {}
         self._baudrate = config.baudrate
+        # Copy-on-write: add/remove assign a new tuple, so leader-reader iterates it without a lock. The list
+        # and its error figures survive disconnect()/connect().
+        self._listeners: tuple[Callable[[LeaderSample], None], ...] = ()
+        self._listeners_lock = threading.Lock()  # serialises add/remove only
+        self._listener_errors = 0
+        self._listener_error: str | None = None
         self._reset_state()
 
     # ----- lifecycle -----
@@ -489,12 +501,25 @@ class DynamixelLeader:
         self._reads += 1
         sample = LeaderSample(angles=angles, counts=counts, timestamp_ns=(t0 + t1) // 2, seq=self._reads)
         self._sample = sample
+        if self._listeners:
+            self._notify(sample)
         self._consecutive = 0
         self._streak_ids.clear()
         self._last_good_s = now_s
         self._window_reads += 1
         self._tick_rate(now_s)
         return sample
+
+    def _notify(self, sample: LeaderSample) -> None:
+        for fn in self._listeners:
+            try:
+                fn(sample)
+            except Exception as e:  # a listener must never stop the reader
+                self._listener_errors += 1
+                if self._listener_error is None:
+                    self._listener_error = f"sample listener {fn!r} raised {type(e).__name__}: {e}"
+                    log.warning("%s: %s (logged once; counted in health()['listener_errors'])",
+                                self._where(), self._listener_error, exc_info=True)  # fmt: skip
 
     def _count_failure(self, kind: str, dxl_id: int | None) -> None:
         self._failures += 1
@@ -563,6 +588,24 @@ class DynamixelLeader:
     def _fail(self, error: DynamixelError) -> None:
         self._error = error
         log.error("leader-reader stopped: %s", error)
+
+    # ----- listeners -----
+    def add_sample_listener(self, fn: Callable[[LeaderSample], None]) -> None:
+        """Call fn(sample) on leader-reader right after each new sample is published (read_once(): on its caller).
+
+        Listeners run in the order added and must be quick (they delay the next read); one that raises is
+        counted in health()["listener_errors"] and logged once, never stopping the reader.
+        """
+        with self._listeners_lock:
+            self._listeners = (*self._listeners, fn)
+
+    def remove_sample_listener(self, fn: Callable[[LeaderSample], None]) -> None:
+        """Stop calling fn (its earliest registration); a no-op if it is not registered."""
+        with self._listeners_lock:
+            listeners = list(self._listeners)
+            if fn in listeners:
+                listeners.remove(fn)
+                self._listeners = tuple(listeners)
 
     # ----- outputs -----
     def latest(self) -> LeaderSample | None:
@@ -642,4 +685,6 @@ class DynamixelLeader:
             "reader_cpu_s": self._reader_cpu_s,
             "calibration_id": None if self._calibration is None else self._calibration.id,
             "error": None if self._error is None else str(self._error),
+            "listener_errors": self._listener_errors,
+            "listener_error": self._listener_error,
         }

@@ -8,6 +8,11 @@ sample's age grows meanwhile) and never dies on a bad frame: it rejects it and c
 
 Values are baseline-subtracted counts once a baseline is captured (`capture_baseline()`, fingers
 free) or set (`set_baseline()`); the raw counts stay in every sample, so raw = values + baseline.
+
+Sample listeners (`add_sample_listener`) are called on `xela-client` with each new sample, in order,
+right after it is stored (e.g. to copy it into shared memory for a tick process). A listener that
+raises is counted (`health()["listener_errors"]`, first message in `health()["listener_error"]`,
+logged once) and never stops the client.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -189,6 +195,10 @@ class XelaStream:
         self._error: BaseException | None = None
         self._last_problem = ""
         self._warned: dict[str, float] = {}
+        # Copy-on-write: add/remove assign a new tuple (under _lock), so xela-client iterates it without a lock.
+        self._listeners: tuple[Callable[[TactileSample], None], ...] = ()
+        self._listener_errors = 0
+        self._listener_error: str | None = None
 
     # ----- lifecycle -----
     def connect(self, wait: bool = True) -> None:
@@ -251,6 +261,10 @@ class XelaStream:
             frame, t_ns, baseline = self._frame, self._frame_ns, self._baseline
         if frame is None:
             return None
+        return self._sample_of(frame, t_ns, baseline)
+
+    @staticmethod
+    def _sample_of(frame: XelaFrame, t_ns: int, baseline: np.ndarray | None) -> TactileSample:
         raw = frame.raw.copy()
         values = raw - baseline if baseline is not None else raw.copy()
         return TactileSample(
@@ -262,6 +276,38 @@ class XelaStream:
             timestamp_ns=t_ns,
             source=frame.source,
         )
+
+    # ----- listeners -----
+    def add_sample_listener(self, fn: Callable[[TactileSample], None]) -> None:
+        """Call fn(sample) on xela-client right after each new valid frame is stored (the sample latest() gives).
+
+        Listeners run in the order added and must be quick (they delay the next frame); one that raises is
+        counted in health()["listener_errors"] and logged once, never stopping the client.
+        """
+        with self._lock:
+            self._listeners = (*self._listeners, fn)
+
+    def remove_sample_listener(self, fn: Callable[[TactileSample], None]) -> None:
+        """Stop calling fn (its earliest registration); a no-op if it is not registered."""
+        with self._lock:
+            listeners = list(self._listeners)
+            if fn in listeners:
+                listeners.remove(fn)
+                self._listeners = tuple(listeners)
+
+    def _notify(self, sample: TactileSample) -> None:
+        for fn in self._listeners:
+            try:
+                fn(sample)
+            except Exception as e:  # a listener must never stop the client
+                with self._lock:
+                    self._listener_errors += 1
+                    first = self._listener_error is None
+                    if first:
+                        self._listener_error = f"sample listener {fn!r} raised {type(e).__name__}: {e}"
+                if first:
+                    log.warning("XELA stream from %s: %s (logged once; counted in health()['listener_errors'])",
+                                self.config.url, self._listener_error, exc_info=True)  # fmt: skip
 
     # ----- baseline -----
     @property
@@ -339,6 +385,8 @@ class XelaStream:
                 "stale": age_s is None or age_s > self.config.stale_after_s,
                 "baseline_set": self._baseline is not None,
                 "last_problem": self._last_problem,
+                "listener_errors": self._listener_errors,
+                "listener_error": self._listener_error,
             }
         return snap
 
@@ -466,3 +514,6 @@ class XelaStream:
                 self._first_ns = t_ns
             if self._capture is not None:
                 self._capture.append(frame.raw)
+            baseline = self._baseline
+        if self._listeners:
+            self._notify(self._sample_of(frame, t_ns, baseline))

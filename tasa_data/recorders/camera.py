@@ -5,14 +5,21 @@ Both camera classes have the small interface the recorder uses, as the drivers d
 the monotonic ns time it arrived), `error()` and `health()`. Each keeps the latest frame on its own
 thread (`camera-fake` / `camera-reader`), and makes a new array per frame, so the 10 Hz tick keeps a frame
 by reference without copying it. lerobot (and OpenCV) are imported only when a real camera is built.
+
+Frame listeners (`add_frame_listener`) are called on the capture thread with each new frame, in order,
+right after it is stored (e.g. to copy it into shared memory for a tick process). A listener that raises
+is counted (`health()["listener_errors"]`, first message in `health()["listener_error"]`, logged once)
+and never stops the capture.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +27,8 @@ import numpy as np
 
 from tasa_data.datasets.sidecar import CameraSpec
 from tasa_data.drivers.errors import DeviceNotFoundError, DriverError
+
+log = logging.getLogger(__name__)
 
 NS = 1_000_000_000
 COUNTER_BITS = 16  # the fake draws its frame counter as this many black/white blocks along the top
@@ -88,20 +97,50 @@ class CameraFrame:
 
 
 class _FrameKeeper:
-    """The latest frame, arrival times for the rate figure, and a fatal error, shared by both cameras."""
+    """The latest frame, arrival times, a fatal error and the frame listeners: the state both cameras share."""
 
-    def __init__(self, history: int = 4096) -> None:
+    def __init__(self, what: str = "camera", history: int = 4096) -> None:
+        self.what = what  # names the camera in the listener warning
         self.frame: CameraFrame | None = None
         self.times: collections.deque[int] = collections.deque(maxlen=64)
         self.history: collections.deque[tuple[int, int]] = collections.deque(maxlen=history)
         self.fatal: BaseException | None = None
         self.timeouts = 0
+        # Copy-on-write: add/remove assign a new tuple, so the capture thread iterates it without a lock.
+        self.listeners: tuple[Callable[[CameraFrame], None], ...] = ()
+        self._listeners_lock = threading.Lock()  # serialises add/remove only
+        self.listener_errors = 0
+        self.listener_error: str | None = None
+
+    def add_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        with self._listeners_lock:
+            self.listeners = (*self.listeners, fn)
+
+    def remove_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        with self._listeners_lock:
+            listeners = list(self.listeners)
+            if fn in listeners:
+                listeners.remove(fn)
+                self.listeners = tuple(listeners)
+
+    def _notify(self, frame: CameraFrame) -> None:
+        for fn in self.listeners:
+            try:
+                fn(frame)
+            except Exception as e:  # a listener must never stop the capture thread
+                self.listener_errors += 1
+                if self.listener_error is None:
+                    self.listener_error = f"frame listener {fn!r} raised {type(e).__name__}: {e}"
+                    log.warning("%s: %s (logged once; counted in health()['listener_errors'])",
+                                self.what, self.listener_error, exc_info=True)  # fmt: skip
 
     def keep(self, image: np.ndarray, index: int) -> CameraFrame:
         frame = CameraFrame(image, time.monotonic_ns(), index)
         self.frame = frame  # one reference assignment: readers see the old or the new frame whole
         self.times.append(frame.timestamp_ns)
         self.history.append((index, frame.timestamp_ns))
+        if self.listeners:
+            self._notify(frame)
         return frame
 
     def health(self) -> dict[str, Any]:
@@ -114,6 +153,8 @@ class _FrameKeeper:
             "frames": 0 if frame is None else frame.index + 1,
             "timeouts": self.timeouts,
             "error": None if self.fatal is None else str(self.fatal),
+            "listener_errors": self.listener_errors,
+            "listener_error": self.listener_error,
         }
 
 
@@ -169,7 +210,7 @@ class FakeCamera:
 
     def __init__(self, config: CameraConfig | None = None) -> None:
         self.config = (config or CameraConfig()).validate()
-        self._keeper = _FrameKeeper()
+        self._keeper = _FrameKeeper(f'fake camera "{self.config.name}"')
         self._stop = threading.Event()
         self._stall_until_ns = 0
         self._thread: threading.Thread | None = None
@@ -224,6 +265,18 @@ class FakeCamera:
     def latest(self) -> CameraFrame | None:
         return self._keeper.frame
 
+    def add_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        """Call fn(frame) on the capture thread right after each new frame is stored (the frame latest() gives).
+
+        Listeners run in the order added and must be quick (they delay the next frame); one that raises is
+        counted in health()["listener_errors"] and logged once, never stopping the capture.
+        """
+        self._keeper.add_listener(fn)
+
+    def remove_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        """Stop calling fn (its earliest registration); a no-op if it is not registered."""
+        self._keeper.remove_listener(fn)
+
     def timestamp_of(self, index: int) -> int | None:
         """When frame `index` arrived (monotonic ns), while it is among the last few thousand frames."""
         for i, ts in reversed(list(self._keeper.history)):  # a snapshot: the camera thread keeps appending
@@ -263,7 +316,7 @@ class OpenCVCameraAdapter:
     def __init__(self, config: CameraConfig, camera: Any = None) -> None:
         self.config = config.validate()
         self._camera = camera
-        self._keeper = _FrameKeeper()
+        self._keeper = _FrameKeeper(_describe(self.config))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -350,6 +403,18 @@ class OpenCVCameraAdapter:
 
     def __exit__(self, *exc: object) -> None:
         self.disconnect()
+
+    def add_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        """Call fn(frame) on the capture thread right after each new frame is stored (the frame latest() gives).
+
+        Listeners run in the order added and must be quick (they delay the next frame); one that raises is
+        counted in health()["listener_errors"] and logged once, never stopping the capture.
+        """
+        self._keeper.add_listener(fn)
+
+    def remove_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
+        """Stop calling fn (its earliest registration); a no-op if it is not registered."""
+        self._keeper.remove_listener(fn)
 
     def latest(self) -> CameraFrame | None:
         return self._keeper.frame

@@ -87,6 +87,9 @@ class RecordConfig:
     # SCHED_FIFO priority for the tick thread (Linux; needs root, CAP_SYS_NICE or an rtprio limit), below the
     # Allegro PD loop's 50; where it is not permitted the tick runs normally. 0 keeps normal scheduling.
     realtime_priority: int = 40
+    # Where the 10 Hz clock runs: "auto" (its own process when the rig's streams are in shared memory, as on
+    # the real, fake and sim rigs), "process" (insist on it), "thread" (a thread of the recorder).
+    tick_isolation: str = "auto"
     log_level: str = "INFO"
 
 
@@ -180,6 +183,7 @@ def record(cfg: RecordConfig) -> int:
         progress_every_s=cfg.progress_every_s,
         seed=cfg.seed,
         realtime_priority=cfg.realtime_priority,
+        tick_isolation=cfg.tick_isolation,
     )
 
     def on_saved(index, record):

@@ -27,6 +27,7 @@ from tasa_data.drivers.allegro import AllegroConfig
 from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
 from tasa_data.drivers.xela import XelaConfig
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.recorders.board import SampleBoard, SlotSpec
 from tasa_data.recorders.camera import CameraConfig
 from tasa_data.recorders.sync import StreamSource
 
@@ -351,6 +352,9 @@ class Rig:
         self.xela: Any = None
         self.camera: Any = None
         self._connected: list[Any] = []
+        # Every stream's latest sample in shared memory, for the tick process (see _open_board).
+        self.board: SampleBoard | None = None
+        self._listeners: list[tuple[Any, str, Callable]] = []
 
     @property
     def kind(self) -> str:
@@ -404,12 +408,79 @@ class Rig:
                 self._connected.append(dev)
             if self.leader.calibration is None:
                 raise RigError("the leader has no calibration: set devices.leader.config.calibration_path")
+            self._open_board()
         except BaseException:
             self.disconnect()
             raise
         return self
 
+    def _open_board(self) -> None:
+        """Publish each device's new samples, on the device's own thread, into a `SampleBoard`.
+
+        The tick process reads the board (and the Allegro PD process's own state block) at each deadline, so
+        the 10 Hz clock does not wait for this process. Devices without the listener hooks (a custom backend)
+        leave the streams in-process only, and the session ticks on a thread instead.
+        """
+        profile = self.profile
+        slots = [SlotSpec("leader", (profile.n_joints,)), SlotSpec("tactile", (profile.n_tactile,))]
+        specs = self.camera_specs() if self.camera is not None else []
+        slots += [SlotSpec(c.stream, (c.height, c.width, c.channels), "uint8") for c in specs]
+        if not (
+            hasattr(self.leader, "add_sample_listener")
+            and hasattr(self.xela, "add_sample_listener")
+            and (self.camera is None or hasattr(self.camera, "add_frame_listener"))
+        ):
+            return
+        board = self.board = SampleBoard(slots)
+        leader, n_tactile = self.leader, profile.n_tactile
+
+        def on_leader(_sample: Any) -> None:
+            r = leader.follower_targets()  # cached per sample: teleop's call for the same sample is free
+            if r is not None:
+                board.publish("leader", r[0], r[1])
+
+        def on_tactile(sample: Any) -> None:
+            board.publish("tactile", sample.values.reshape(n_tactile), sample.timestamp_ns)
+
+        self._listen(self.leader, "sample", on_leader)
+        self._listen(self.xela, "sample", on_tactile)
+        for c in specs:
+            stream = c.stream
+
+            def on_frame(frame: Any, stream: str = stream, spec: CameraSpec = c) -> None:
+                if not board.publish(stream, frame.image, frame.timestamp_ns) and board.rejected[stream] == 1:
+                    log.error(
+                        "camera %s gives frames of shape %s, not the configured (%d, %d, %d): they are not "
+                        "recorded; set the camera's width and height to what it delivers",
+                        spec.name,
+                        getattr(frame.image, "shape", None),
+                        spec.height,
+                        spec.width,
+                        spec.channels,
+                    )
+
+            self._listen(self.camera, "frame", on_frame)
+        # Samples that arrived before the listeners did.
+        on_leader(None)
+        x = self.xela.latest()
+        if x is not None:
+            on_tactile(x)
+
+    def _listen(self, device: Any, kind: str, fn: Callable) -> None:
+        getattr(device, f"add_{kind}_listener")(fn)
+        self._listeners.append((device, kind, fn))
+
+    def _close_board(self) -> None:
+        for device, kind, fn in reversed(self._listeners):
+            with contextlib.suppress(Exception):
+                getattr(device, f"remove_{kind}_listener")(fn)
+        self._listeners.clear()
+        board, self.board = self.board, None
+        if board is not None:
+            board.close()
+
     def disconnect(self) -> None:
+        self._close_board()
         for dev in reversed(self._connected):
             with contextlib.suppress(Exception):
                 dev.disconnect()
@@ -449,11 +520,12 @@ class Rig:
             t = leader.follower_targets()
             return None if t is None else (np.asarray(t[0], dtype=np.float32), t[1])
 
+        shm = self._tick_sources()
         streams = [
-            StreamSource("follower", follower, b.follower, hand.error),
-            StreamSource("tactile", tactile, b.tactile, xela.error),
-            StreamSource("action", action, b.action, hand.error),
-            StreamSource("leader", leader_targets, b.leader, leader.error),
+            StreamSource("follower", follower, b.follower, hand.error, shm.get("follower")),
+            StreamSource("tactile", tactile, b.tactile, xela.error, shm.get("tactile")),
+            StreamSource("action", action, b.action, hand.error, shm.get("action")),
+            StreamSource("leader", leader_targets, b.leader, leader.error, shm.get("leader")),
         ]
         camera = self.camera
         if camera is not None:
@@ -464,8 +536,37 @@ class Rig:
                 return None if f is None else (f.image, f.timestamp_ns)
 
             for spec in self.camera_specs():
-                streams.append(StreamSource(spec.stream, camera_frame, b.camera, camera.error))
+                streams.append(StreamSource(spec.stream, camera_frame, b.camera, camera.error, shm.get(spec.stream)))
         return streams
+
+    def _tick_sources(self) -> dict[str, dict[str, Any]]:
+        """Where the tick process reads each stream: the board's slots, the Allegro PD process's state block."""
+        board = self.board
+        shared = getattr(self.hand, "shared_state", None)
+        hand_block = shared() if callable(shared) else None
+        if board is None or hand_block is None:
+            return {}
+        desc = board.describe()
+        out: dict[str, dict[str, Any]] = {}
+        for slot in board.slots:
+            out[slot.name] = {
+                "kind": "board",
+                "board": desc,
+                "slot": slot.name,
+                "shape": list(slot.shape),
+                "dtype": slot.dtype,
+            }
+        active = [int(i) for i in self.profile.active_joint_indices]
+        for name, what in (("follower", "q"), ("action", "target")):
+            out[name] = {
+                "kind": "allegro",
+                "allegro": hand_block,
+                "field": what,
+                "index": active,
+                "shape": [len(active)],
+                "dtype": "float32",
+            }
+        return out
 
     def wait_ready(self, timeout_s: float = 5.0, bounds: StreamBounds | None = None) -> None:
         """Wait until every stream has a fresh sample; raises RigError naming the silent ones."""

@@ -26,8 +26,16 @@ from tasa_data.recorders.episode import EpisodeBuffer
 from tasa_data.recorders.rig import Rig, StreamBounds
 from tasa_data.recorders.sync import Synchronizer, Tick
 from tasa_data.recorders.teleop import TeleopLoop
+from tasa_data.recorders.tick_process import ProcessSynchronizer, tick_sources
 
 log = logging.getLogger(__name__)
+
+TICK_ISOLATIONS = ("auto", "process", "thread")
+_NO_SHARED_STREAMS = (
+    "tick_isolation 'process' needs every stream in shared memory: the Allegro hand in its PD process "
+    "(allegro pd_isolation 'process', or 'auto' on a CAN bus other processes reach) and drivers with sample "
+    "listeners; use tick_isolation 'auto' or 'thread'"
+)
 
 
 @dataclass
@@ -50,6 +58,16 @@ class SessionSettings:
     realtime_priority: int = 40  # SCHED_FIFO priority of the tick thread where permitted (0: normal scheduling)
     # Collect garbage between episodes and freeze the heap for the episode (see _settle_heap).
     freeze_gc: bool = True
+    # Where the 10 Hz clock runs: "process" (its own process, reading the rig's shared-memory board: the
+    # recorder's GIL cannot delay it), "thread" (a thread of the recorder), "auto" (process when every
+    # stream has a shared-memory source).
+    tick_isolation: str = "auto"
+    # The tick wakes this long before each deadline and spins to it (see docs/recording.md, timing).
+    tick_spin_s: float = 0.002
+
+    def __post_init__(self) -> None:
+        if self.tick_isolation not in TICK_ISOLATIONS:
+            raise ValueError(f"tick_isolation must be one of {TICK_ISOLATIONS}, got {self.tick_isolation!r}")
 
 
 @dataclass
@@ -93,7 +111,9 @@ class RecordingSession:
         self.printer = printer or control.notify
         self.results: list[EpisodeResult] = []
         self.teleop = TeleopLoop(rig.leader, rig.hand, stale_after_s=settings.bounds.leader)
-        self._sync: Synchronizer | None = None
+        if settings.tick_isolation == "process" and tick_sources(rig.streams(settings.bounds)) is None:
+            raise ValueError(_NO_SHARED_STREAMS)
+        self._sync: Synchronizer | ProcessSynchronizer | None = None
 
     # ----- session -----
     def run(self) -> list[EpisodeResult]:
@@ -180,24 +200,24 @@ class RecordingSession:
         display = self.display
         control = self.control
         set_tick = getattr(control, "set_tick", None)
+        gt_at = None if sim is None else getattr(sim, "ground_truth_at", None)
 
         def on_tick(tick: Tick) -> None:
-            gt = sim.ground_truth() if sim is not None else None
+            # The ground truth as of the tick's reading (this runs later than that with the tick process).
+            gt = gt_at(tick.taken_ns) if gt_at is not None else None
             buf.append(tick, gt)
             if set_tick is not None:
                 set_tick(tick.index + 1)
             if display is not None:
                 display.log_frame(buf.last_frame(), {"stale": list(tick.stale), "lateness_ms": tick.lateness_ns / 1e6})
 
-        sync = self._sync = Synchronizer(
-            self.rig.streams(s.bounds),
-            s.fps,
-            on_tick,
-            late_after_s=s.late_after_s,
-            fault_after_s=s.fault_after_s,
-            realtime_priority=s.realtime_priority,
-        )
-        sync.start(s.episode_frames)
+        sync = self._sync = self._synchronizer(on_tick)
+        try:
+            sync.start(s.episode_frames)
+        except Exception as e:  # the tick process did not start: nothing was recorded yet
+            self.teleop.hold(str(e))
+            self.control.notify(f"episode {saved_so_far + 1} could not start: {e}")
+            return EpisodeResult(attempt, "faulted", 0, reason=str(e))
         command = None
         next_progress = time.monotonic() + s.progress_every_s
         while not sync.wait(0.02):
@@ -247,6 +267,23 @@ class RecordingSession:
         )
         return EpisodeResult(attempt, "saved", buf.length, reason, stats, fut)
 
+    def _synchronizer(self, on_tick: Callable[[Tick], None]) -> Synchronizer | ProcessSynchronizer:
+        """The episode's clock: in the tick process when the streams allow it (see `tick_isolation`)."""
+        s = self.settings
+        streams = self.rig.streams(s.bounds)
+        kwargs = dict(
+            late_after_s=s.late_after_s,
+            fault_after_s=s.fault_after_s,
+            realtime_priority=s.realtime_priority,
+            spin_s=s.tick_spin_s,
+        )
+        shared = tick_sources(streams) is not None
+        if s.tick_isolation == "process" and not shared:
+            raise ValueError(_NO_SHARED_STREAMS)
+        if s.tick_isolation != "thread" and shared:
+            return ProcessSynchronizer(streams, s.fps, on_tick, **kwargs)
+        return Synchronizer(streams, s.fps, on_tick, **kwargs)
+
     def _submit(self, buf: EpisodeBuffer, baseline: np.ndarray, stats: dict, attempt: int, outcome: str, fault=None):
         extra: dict[str, Any] = {"attempt": attempt, "seed": self.settings.seed + attempt}
         if fault is not None:
@@ -265,7 +302,7 @@ class RecordingSession:
         gt = buf.ground_truth() if self.rig.sim is not None else None
         return self.writer.submit(buf.frames(self.task_string), record, gt or None)
 
-    def _progress(self, saved: int, frames: int, sync: Synchronizer) -> str:
+    def _progress(self, saved: int, frames: int, sync: Synchronizer | ProcessSynchronizer) -> str:
         s = self.settings
         left = (s.episode_frames - frames) / s.fps
         h = self.rig.health()

@@ -49,6 +49,8 @@ class StreamSource:
     read_fn: Callable[[], tuple[np.ndarray, int] | None]
     max_age_s: float
     error_fn: Callable[[], BaseException | None] | None = None
+    # Where the tick process reads this stream (see tick_process.tick_sources); None: only in this process.
+    shm: dict[str, Any] | None = None
 
     def read(self) -> Sample | None:
         r = self.read_fn()
@@ -251,65 +253,87 @@ class Synchronizer:
         clock = self.clock
         period = self.period_ns
         t0 = self.t0_ns = clock() if t0_ns is None else int(t0_ns)
-        last_values: dict[str, np.ndarray] = {}
-        last_stamps: dict[str, int] = {}
-        stale_since: dict[str, int | None] = {s.name: None for s in streams}
+        judge = TickJudge(streams, stats, t0, self._fault_after_ns)
         k = 0
         while n_ticks is None or k < n_ticks:
             deadline = t0 + k * period
             self._wait_until(deadline)
             if self._stop.is_set():
                 break
-            now = clock()
-            if stats.ticks >= stats.lateness_ns.size:
-                stats._grow()
-            lateness = now - deadline
-            stale: list[str] = []
-            fault = None
-            for s in streams:
-                name = s.name
-                err = s.error()
-                if err is not None:
-                    fault = f"{name} stream failed: {err}"
-                    break
-                sample = s.read()
-                if sample is not None:
-                    last_values[name] = sample.value
-                    last_stamps[name] = sample.timestamp_ns
-                ts = last_stamps.get(name)
-                age = now - ts if ts is not None else now - t0
-                stats.ages_ns[name][k] = age
-                if ts is None or age > s.max_age_s * NS:
-                    stale.append(name)
-                    stats.stale[name] += 1
-                    since = stale_since[name]
-                    if since is None:
-                        since = stale_since[name] = now if ts is None else ts + int(s.max_age_s * NS)
-                    if ts is None and k == 0:
-                        fault = f"{name} stream has no sample at the first tick: check that the device streams"
-                        break
-                    if now - since > self._fault_after_ns[name]:
-                        fault = (
-                            f"{name} stream stale for {(now - since) / 1e9:.2f} s (last sample "
-                            f"{age / 1e6:.0f} ms old, bound {s.max_age_s * 1e3:.0f} ms)"
-                        )
-                        break
-                else:
-                    stale_since[name] = None
-            if fault is not None:
-                self.fault = fault
+            samples = [s.read() for s in streams]
+            now = clock()  # after the reads, so no sample is newer than the frame's time
+            tick = judge.judge(k, deadline, now, samples)
+            if tick is None:
+                self.fault = judge.fault
                 self.stop_reason = self.stop_reason or "fault"
                 break
-            stats.lateness_ns[k] = lateness
-            if lateness > self.late_after_ns:
-                stats.late_ticks += 1
-            if lateness >= period:
-                stats.missed_ticks += 1
-            stats.ticks = k + 1
             if self.on_tick is not None:
-                self.on_tick(Tick(k, deadline, now, dict(last_values), dict(last_stamps), tuple(stale)))
+                self.on_tick(tick)
             k += 1
         return stats
+
+
+class TickJudge:
+    """Turns one tick's readings into a `Tick`: stale checks, faults and the stats (shared by both tick loops).
+
+    The thread loop reads the streams at the tick itself; the process loop (`tick_process.py`) reads them in
+    the tick process and judges the readings here later, with the same rules and the tick's own times.
+    """
+
+    def __init__(self, streams: list[Stream], stats: SyncStats, t0_ns: int, fault_after_ns: Mapping[str, int]):
+        self.streams = streams
+        self.stats = stats
+        self.t0 = t0_ns
+        self.fault_after_ns = fault_after_ns
+        self.fault: str | None = None
+        self._values: dict[str, np.ndarray] = {}
+        self._stamps: dict[str, int] = {}
+        self._stale_since: dict[str, int | None] = {s.name: None for s in streams}
+
+    def judge(self, k: int, deadline: int, now: int, samples: list[Sample | None]) -> Tick | None:
+        """The tick for these readings (taken at `now`), or None with `fault` set when the run must stop."""
+        stats = self.stats
+        if stats.ticks >= stats.lateness_ns.size:
+            stats._grow()
+        last_values, last_stamps, stale_since, t0 = self._values, self._stamps, self._stale_since, self.t0
+        lateness = now - deadline
+        stale: list[str] = []
+        for s, sample in zip(self.streams, samples, strict=True):
+            name = s.name
+            err = s.error()
+            if err is not None:
+                self.fault = f"{name} stream failed: {err}"
+                return None
+            if sample is not None:
+                last_values[name] = sample.value
+                last_stamps[name] = sample.timestamp_ns
+            ts = last_stamps.get(name)
+            age = now - ts if ts is not None else now - t0
+            stats.ages_ns[name][k] = age
+            if ts is None or age > s.max_age_s * NS:
+                stale.append(name)
+                stats.stale[name] += 1
+                since = stale_since[name]
+                if since is None:
+                    since = stale_since[name] = now if ts is None else ts + int(s.max_age_s * NS)
+                if ts is None and k == 0:
+                    self.fault = f"{name} stream has no sample at the first tick: check that the device streams"
+                    return None
+                if now - since > self.fault_after_ns[name]:
+                    self.fault = (
+                        f"{name} stream stale for {(now - since) / 1e9:.2f} s (last sample "
+                        f"{age / 1e6:.0f} ms old, bound {s.max_age_s * 1e3:.0f} ms)"
+                    )
+                    return None
+            else:
+                stale_since[name] = None
+        stats.lateness_ns[k] = lateness
+        if lateness > stats.late_after_ns:
+            stats.late_ticks += 1
+        if lateness >= round(NS / stats.fps):
+            stats.missed_ticks += 1
+        stats.ticks = k + 1
+        return Tick(k, deadline, now, dict(last_values), dict(last_stamps), tuple(stale))
 
 
 def relative_sleep_run(

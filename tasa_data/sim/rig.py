@@ -5,7 +5,8 @@ calibration's `follower_to_counts`), a `SimulatedAllegro` on its own virtual CAN
 dynamics include the world's contact torque through `set_external_torque`), and a `FakeXelaServer`
 whose frames are the world's taxel counts for the simulated hand's true joints. The recorder builds its
 drivers from `leader_config()` + `leader_serial()`, `allegro_config()` and `xela_config()` exactly as for a
-real rig, and reads the simulator's ground truth beside them (`ground_truth()`).
+real rig, and reads the simulator's ground truth beside them (`ground_truth()`, or `ground_truth_at(t_ns)`
+for the entry current at a past instant, e.g. a tick's, when the reading thread runs late).
 
 Threads (owned and stopped by the rig): `sim-world` steps objects and the sensor at the tactile rate,
 `sim-operator` keeps the operator's plan ahead of real time; the fakes run their own.
@@ -13,7 +14,10 @@ Threads (owned and stopped by the rig): `sim-world` steps objects and the sensor
 
 from __future__ import annotations
 
+import bisect
+import collections
 import logging
+import math
 import shutil
 import tempfile
 import threading
@@ -35,6 +39,9 @@ _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
 _SIM_WATCHDOG_S = 0.25
+# Ground truth kept for ground_truth_at(): at least 3 s at the world's nominal rate, with margin for the world
+# loop's catch-up bursts on a loaded host.
+_GT_HISTORY_S = 4.0
 
 
 class SimRig:
@@ -89,6 +96,9 @@ class SimRig:
         zeros = np.zeros((1, *self.profile.tactile_shape))
         self._raw = self.world.sensor.read(zeros)[0]
         self._gt = self._ground_truth_of(None)
+        # A new history per world: ground truth from before a reset is never returned for a time after it.
+        maxlen = max(2, math.ceil(self.preset.tactile_hz * _GT_HISTORY_S))
+        self._gt_history: collections.deque[dict] = collections.deque([self._gt], maxlen=maxlen)
 
     def _build_fakes(self) -> None:
         from tasa_data.drivers.fake.allegro import SimulatedAllegro
@@ -207,6 +217,7 @@ class SimRig:
                         self._target = np.asarray(target[0]).copy()
                 self._raw = obs.raw[0]
                 self._gt = self._ground_truth_of(obs)
+                self._gt_history.append(self._gt)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -0.5:  # far behind (a loaded host): skip ahead instead of bursting
@@ -327,6 +338,16 @@ class SimRig:
         `external_force` (n_tactile, counts like observation.tactile), `timestamp_ns` (monotonic)."""
         with self._lock:
             return dict(self._gt)
+
+    def ground_truth_at(self, t_ns: int) -> dict | None:
+        """The ground truth current at monotonic time t_ns: the newest entry with `timestamp_ns` <= t_ns (the
+        same content as `ground_truth()`), from the last few seconds since the last reset; the newest entry
+        for a t_ns after every entry; None if t_ns is before every entry kept (too old, or before the reset)."""
+        with self._lock:
+            history = self._gt_history
+            # Timestamps increase along the deque: one monotonic clock, appended under this lock.
+            i = bisect.bisect_right(history, t_ns, key=lambda gt: gt["timestamp_ns"])
+            return None if i == 0 else dict(history[i - 1])
 
     def reset_episode(self, seed: int | None = None) -> None:
         """A new operator episode / object trial (seed: the episode's; default the next one)."""
