@@ -259,8 +259,9 @@ class HandSafetyMonitor:
 
     def _drain(self) -> None:
         proto = self._proto
-        frames = self.allegro.received()
-        self.allegro.clear_received()  # frames arriving between the copy and the clear go unchecked (rare)
+        # Copied and emptied under the hand's lock: a SYSTEM_OFF landing between a copy and a separate clear was
+        # lost (seen under load, where the GIL changed hands between the two).
+        frames = self.allegro.take_received()
         jpf = proto.JOINTS_PER_FINGER
         for fr in frames:
             if proto.SET_TORQUE <= fr.msg_id < proto.SET_TORQUE + proto.N_FINGERS and len(fr.data) == proto.FINGER_DLC:

@@ -42,7 +42,7 @@ _SUBSTEP_S = 0.0005
 
 @dataclass(frozen=True)
 class ReceivedFrame:
-    """A frame the simulated hand received, with its monotonic receive time."""
+    """A frame the simulated hand received, with the monotonic time it went on the wire (the bus timestamp)."""
 
     timestamp_ns: int
     arbitration_id: int
@@ -213,6 +213,13 @@ class SimulatedAllegro:
         with self._lock:
             self._log.clear()
 
+    def take_received(self) -> list[ReceivedFrame]:
+        """The received log, emptied in the same step: a frame that arrives meanwhile is kept for the next call."""
+        with self._lock:
+            out = list(self._log)
+            self._log.clear()
+        return out
+
     def received_pwm(self) -> list[tuple[int, int, tuple[int, ...]]]:
         """(receive ns, finger, 4 PWM values) of every well-formed SET_TORQUE frame received."""
         out = []
@@ -294,10 +301,17 @@ class SimulatedAllegro:
     def _handle(self, msg: can.Message, now: float) -> None:
         msg_id, dev = proto.split_wire_id(msg.arbitration_id)
         data = bytes(msg.data)
+        # Logged at the time the frame went on the wire (the bus's timestamp), as a real hand receives it: this
+        # thread may get to it later when its process is busy.
+        t_ns = time.monotonic_ns()
+        if msg.timestamp:
+            lag_s = time.time() - msg.timestamp
+            if 0.0 < lag_s < 10.0:
+                t_ns -= int(lag_s * 1e9)
         with self._lock:
             self._log.append(
                 ReceivedFrame(
-                    timestamp_ns=time.monotonic_ns(),
+                    timestamp_ns=t_ns,
                     arbitration_id=msg.arbitration_id,
                     msg_id=msg_id,
                     device_id=dev,
