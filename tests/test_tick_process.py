@@ -250,3 +250,11 @@ def test_values_are_never_torn_under_a_concurrent_writer(board):
     finally:
         stop.set()
         t.join()
+
+
+def test_publish_after_close_stores_nothing_and_an_unknown_slot_is_an_error():
+    b = SampleBoard([SlotSpec("a", (1,))])
+    with pytest.raises(KeyError, match="slots"):
+        b.publish("nope", np.zeros(1), 1)
+    b.close()
+    assert b.publish("a", np.zeros(1, dtype=np.float32), 1) is False  # a driver thread racing disconnect

@@ -116,9 +116,17 @@ class SampleBoard:
         raise KeyError(f"no slot {name!r} on this board (slots: {[s.name for s in self.slots]})")
 
     def publish(self, name: str, value: np.ndarray, timestamp_ns: int) -> bool:
-        """Store a stream's newest sample; a value of the wrong shape is counted in `rejected`, not stored."""
+        """Store a stream's newest sample; a value of the wrong shape is counted in `rejected`, not stored.
+
+        After close() (a driver thread's last sample racing the rig's disconnect) it stores nothing.
+        """
+        buffers = self._values.get(name)
+        if buffers is None:
+            if name not in self.published:
+                raise KeyError(f"no slot {name!r} on this board (slots: {[s.name for s in self.slots]})")
+            return False
         value = np.asarray(value)
-        if value.shape != self._values[name][0].shape:
+        if value.shape != buffers[0].shape:
             self.rejected[name] += 1
             return False
         count = self._count[name]
