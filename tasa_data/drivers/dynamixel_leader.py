@@ -44,6 +44,7 @@ from tasa_data.drivers import dynamixel_protocol as dxp
 from tasa_data.drivers.dynamixel_protocol import DynamixelError
 from tasa_data.drivers.errors import DeviceNotFoundError, DriverConfigError, StreamStaleError
 from tasa_data.drivers.leader_calibration import LeaderCalibration, LeaderCalibrationError, calibrate
+from tasa_data.drivers.listeners import Listeners
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
 try:  # pyserial's reset_input_buffer raises termios.error (not an OSError) on a vanished tty
@@ -251,12 +252,8 @@ class DynamixelLeader:
         self._stop = threading.Event()
         self.models: dict[int, int] = {}
         self._baudrate = config.baudrate
-        # Copy-on-write: add/remove assign a new tuple, so leader-reader iterates it without a lock. The list
-        # and its error figures survive disconnect()/connect().
-        self._listeners: tuple[Callable[[LeaderSample], None], ...] = ()
-        self._listeners_lock = threading.Lock()  # serialises add/remove only
-        self._listener_errors = 0
-        self._listener_error: str | None = None
+        # They and their error figures survive disconnect()/connect().
+        self._listeners = Listeners(self._where)
         self._reset_state()
 
     # ----- lifecycle -----
@@ -501,25 +498,14 @@ class DynamixelLeader:
         self._reads += 1
         sample = LeaderSample(angles=angles, counts=counts, timestamp_ns=(t0 + t1) // 2, seq=self._reads)
         self._sample = sample
-        if self._listeners:
-            self._notify(sample)
+        if self._listeners.fns:
+            self._listeners.notify(sample)
         self._consecutive = 0
         self._streak_ids.clear()
         self._last_good_s = now_s
         self._window_reads += 1
         self._tick_rate(now_s)
         return sample
-
-    def _notify(self, sample: LeaderSample) -> None:
-        for fn in self._listeners:
-            try:
-                fn(sample)
-            except Exception as e:  # a listener must never stop the reader
-                self._listener_errors += 1
-                if self._listener_error is None:
-                    self._listener_error = f"sample listener {fn!r} raised {type(e).__name__}: {e}"
-                    log.warning("%s: %s (logged once; counted in health()['listener_errors'])",
-                                self._where(), self._listener_error, exc_info=True)  # fmt: skip
 
     def _count_failure(self, kind: str, dxl_id: int | None) -> None:
         self._failures += 1
@@ -596,16 +582,11 @@ class DynamixelLeader:
         Listeners run in the order added and must be quick (they delay the next read); one that raises is
         counted in health()["listener_errors"] and logged once, never stopping the reader.
         """
-        with self._listeners_lock:
-            self._listeners = (*self._listeners, fn)
+        self._listeners.add(fn)
 
     def remove_sample_listener(self, fn: Callable[[LeaderSample], None]) -> None:
         """Stop calling fn (its earliest registration); a no-op if it is not registered."""
-        with self._listeners_lock:
-            listeners = list(self._listeners)
-            if fn in listeners:
-                listeners.remove(fn)
-                self._listeners = tuple(listeners)
+        self._listeners.remove(fn)
 
     # ----- outputs -----
     def latest(self) -> LeaderSample | None:
@@ -685,6 +666,5 @@ class DynamixelLeader:
             "reader_cpu_s": self._reader_cpu_s,
             "calibration_id": None if self._calibration is None else self._calibration.id,
             "error": None if self._error is None else str(self._error),
-            "listener_errors": self._listener_errors,
-            "listener_error": self._listener_error,
+            **self._listeners.health(),
         }

@@ -32,6 +32,7 @@ from websockets.sync.client import ClientConnection, connect
 from websockets.uri import parse_uri
 
 from tasa_data.drivers.errors import DeviceNotFoundError
+from tasa_data.drivers.listeners import Listeners
 from tasa_data.drivers.xela_map import (
     PRESETS,
     FingertipMap,
@@ -195,10 +196,7 @@ class XelaStream:
         self._error: BaseException | None = None
         self._last_problem = ""
         self._warned: dict[str, float] = {}
-        # Copy-on-write: add/remove assign a new tuple (under _lock), so xela-client iterates it without a lock.
-        self._listeners: tuple[Callable[[TactileSample], None], ...] = ()
-        self._listener_errors = 0
-        self._listener_error: str | None = None
+        self._listeners = Listeners(lambda: f"XELA stream from {self.config.url}")
 
     # ----- lifecycle -----
     def connect(self, wait: bool = True) -> None:
@@ -284,30 +282,11 @@ class XelaStream:
         Listeners run in the order added and must be quick (they delay the next frame); one that raises is
         counted in health()["listener_errors"] and logged once, never stopping the client.
         """
-        with self._lock:
-            self._listeners = (*self._listeners, fn)
+        self._listeners.add(fn)
 
     def remove_sample_listener(self, fn: Callable[[TactileSample], None]) -> None:
         """Stop calling fn (its earliest registration); a no-op if it is not registered."""
-        with self._lock:
-            listeners = list(self._listeners)
-            if fn in listeners:
-                listeners.remove(fn)
-                self._listeners = tuple(listeners)
-
-    def _notify(self, sample: TactileSample) -> None:
-        for fn in self._listeners:
-            try:
-                fn(sample)
-            except Exception as e:  # a listener must never stop the client
-                with self._lock:
-                    self._listener_errors += 1
-                    first = self._listener_error is None
-                    if first:
-                        self._listener_error = f"sample listener {fn!r} raised {type(e).__name__}: {e}"
-                if first:
-                    log.warning("XELA stream from %s: %s (logged once; counted in health()['listener_errors'])",
-                                self.config.url, self._listener_error, exc_info=True)  # fmt: skip
+        self._listeners.remove(fn)
 
     # ----- baseline -----
     @property
@@ -385,8 +364,7 @@ class XelaStream:
                 "stale": age_s is None or age_s > self.config.stale_after_s,
                 "baseline_set": self._baseline is not None,
                 "last_problem": self._last_problem,
-                "listener_errors": self._listener_errors,
-                "listener_error": self._listener_error,
+                **self._listeners.health(),
             }
         return snap
 
@@ -515,5 +493,5 @@ class XelaStream:
             if self._capture is not None:
                 self._capture.append(frame.raw)
             baseline = self._baseline
-        if self._listeners:
-            self._notify(self._sample_of(frame, t_ns, baseline))
+        if self._listeners.fns:
+            self._listeners.notify(self._sample_of(frame, t_ns, baseline))

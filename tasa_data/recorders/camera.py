@@ -27,6 +27,7 @@ import numpy as np
 
 from tasa_data.datasets.sidecar import CameraSpec
 from tasa_data.drivers.errors import DeviceNotFoundError, DriverError
+from tasa_data.drivers.listeners import Listeners
 
 log = logging.getLogger(__name__)
 
@@ -100,47 +101,20 @@ class _FrameKeeper:
     """The latest frame, arrival times, a fatal error and the frame listeners: the state both cameras share."""
 
     def __init__(self, what: str = "camera", history: int = 4096) -> None:
-        self.what = what  # names the camera in the listener warning
         self.frame: CameraFrame | None = None
         self.times: collections.deque[int] = collections.deque(maxlen=64)
         self.history: collections.deque[tuple[int, int]] = collections.deque(maxlen=history)
         self.fatal: BaseException | None = None
         self.timeouts = 0
-        # Copy-on-write: add/remove assign a new tuple, so the capture thread iterates it without a lock.
-        self.listeners: tuple[Callable[[CameraFrame], None], ...] = ()
-        self._listeners_lock = threading.Lock()  # serialises add/remove only
-        self.listener_errors = 0
-        self.listener_error: str | None = None
-
-    def add_listener(self, fn: Callable[[CameraFrame], None]) -> None:
-        with self._listeners_lock:
-            self.listeners = (*self.listeners, fn)
-
-    def remove_listener(self, fn: Callable[[CameraFrame], None]) -> None:
-        with self._listeners_lock:
-            listeners = list(self.listeners)
-            if fn in listeners:
-                listeners.remove(fn)
-                self.listeners = tuple(listeners)
-
-    def _notify(self, frame: CameraFrame) -> None:
-        for fn in self.listeners:
-            try:
-                fn(frame)
-            except Exception as e:  # a listener must never stop the capture thread
-                self.listener_errors += 1
-                if self.listener_error is None:
-                    self.listener_error = f"frame listener {fn!r} raised {type(e).__name__}: {e}"
-                    log.warning("%s: %s (logged once; counted in health()['listener_errors'])",
-                                self.what, self.listener_error, exc_info=True)  # fmt: skip
+        self.listeners = Listeners(lambda: what, "frame")
 
     def keep(self, image: np.ndarray, index: int) -> CameraFrame:
         frame = CameraFrame(image, time.monotonic_ns(), index)
         self.frame = frame  # one reference assignment: readers see the old or the new frame whole
         self.times.append(frame.timestamp_ns)
         self.history.append((index, frame.timestamp_ns))
-        if self.listeners:
-            self._notify(frame)
+        if self.listeners.fns:
+            self.listeners.notify(frame)
         return frame
 
     def health(self) -> dict[str, Any]:
@@ -153,8 +127,7 @@ class _FrameKeeper:
             "frames": 0 if frame is None else frame.index + 1,
             "timeouts": self.timeouts,
             "error": None if self.fatal is None else str(self.fatal),
-            "listener_errors": self.listener_errors,
-            "listener_error": self.listener_error,
+            **self.listeners.health(),
         }
 
 
@@ -271,11 +244,11 @@ class FakeCamera:
         Listeners run in the order added and must be quick (they delay the next frame); one that raises is
         counted in health()["listener_errors"] and logged once, never stopping the capture.
         """
-        self._keeper.add_listener(fn)
+        self._keeper.listeners.add(fn)
 
     def remove_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
         """Stop calling fn (its earliest registration); a no-op if it is not registered."""
-        self._keeper.remove_listener(fn)
+        self._keeper.listeners.remove(fn)
 
     def timestamp_of(self, index: int) -> int | None:
         """When frame `index` arrived (monotonic ns), while it is among the last few thousand frames."""
@@ -410,11 +383,11 @@ class OpenCVCameraAdapter:
         Listeners run in the order added and must be quick (they delay the next frame); one that raises is
         counted in health()["listener_errors"] and logged once, never stopping the capture.
         """
-        self._keeper.add_listener(fn)
+        self._keeper.listeners.add(fn)
 
     def remove_frame_listener(self, fn: Callable[[CameraFrame], None]) -> None:
         """Stop calling fn (its earliest registration); a no-op if it is not registered."""
-        self._keeper.remove_listener(fn)
+        self._keeper.listeners.remove(fn)
 
     def latest(self) -> CameraFrame | None:
         return self._keeper.frame

@@ -134,6 +134,13 @@ class SyncStats:
         return out
 
 
+def fault_after_ns(streams: list[Stream], fault_after_s: float | Mapping[str, float]) -> dict[str, int]:
+    """Per stream, how long (ns) it may stay stale before the run stops: one value, or one per name (0.5 s default)."""
+    if isinstance(fault_after_s, Mapping):
+        return {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
+    return {s.name: int(float(fault_after_s) * NS) for s in streams}
+
+
 def _thread_name(fps: float) -> str:
     return f"tick-{fps:g}hz"
 
@@ -171,10 +178,7 @@ class Synchronizer:
         self.period_ns = round(NS / self.fps)
         self.on_tick = on_tick
         self.late_after_ns = int(late_after_s * NS)
-        if isinstance(fault_after_s, Mapping):
-            self._fault_after_ns = {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
-        else:
-            self._fault_after_ns = {s.name: int(float(fault_after_s) * NS) for s in streams}
+        self._fault_after_ns = fault_after_ns(streams, fault_after_s)
         if not 0 <= spin_s < 1.0 / self.fps:
             raise ValueError(f"spin_s must be in [0, one period), got {spin_s}")
         self.spin_ns = int(spin_s * NS)

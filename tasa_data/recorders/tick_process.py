@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from tasa_data.recorders.board import SampleBoard, shm_file
-from tasa_data.recorders.sync import NS, Sample, Stream, SyncStats, Tick, TickJudge
+from tasa_data.recorders.sync import NS, Sample, Stream, SyncStats, Tick, TickJudge, fault_after_ns
 
 # ring header (int64 slots)
 _WRITTEN, _STOP, _DONE, _T0, _READY, _RT, _N_HEAD = 0, 1, 2, 3, 4, 5, 8
@@ -236,10 +236,7 @@ class ProcessSynchronizer:
         self.period_ns = round(NS / self.fps)
         self.on_tick = on_tick
         self.late_after_ns = int(late_after_s * NS)
-        if isinstance(fault_after_s, Mapping):
-            self._fault_after_ns = {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
-        else:
-            self._fault_after_ns = {s.name: int(float(fault_after_s) * NS) for s in streams}
+        self._fault_after_ns = fault_after_ns(streams, fault_after_s)
         self.spin_ns = int(spin_s * NS)
         self.realtime_priority = int(realtime_priority)
         self.capacity = max(8, int(ring_s * self.fps))
