@@ -8,7 +8,7 @@ export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: venv test test-fast lint format demo bench fuzz crash-trials soak clean
+.PHONY: venv test test-fast lint typecheck format demo bench fuzz crash-trials soak clean
 
 venv: $(STAMP)
 
@@ -34,6 +34,9 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check tasa_data tests benchmarks reliability
 	$(VENV)/bin/ruff format --check tasa_data tests benchmarks reliability
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy
 
 format: $(STAMP)
 	$(VENV)/bin/ruff check --fix tasa_data tests benchmarks reliability

@@ -6,7 +6,7 @@ returned the 4th finger frame, to right after the 4th SET_TORQUE `bus.send()` re
 
 Phases, each with a fresh hand and driver (SCHED_FIFO for the PD thread where permitted):
   external_process  the headline: the simulated hand in its own process behind the CAN link
-                    (`tasa_data.drivers.fake.can_link`), as a real hand sits behind the kernel; the driver with
+                    (`tasa_data.drivers.allegro.can_link`), as a real hand sits behind the kernel; the driver with
                     its PD loop in its own process (pd_isolation="process"); a numpy busy thread in the caller
                     as the recorder's load. A probe process measures the machine's scheduling floor meanwhile.
   external_process_nort  the same without SCHED_FIFO (a rig user without CAP_SYS_NICE)
@@ -33,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import HostFloor, parse_args, report
 
-from tasa_data.drivers.allegro import AllegroConfig
-from tasa_data.drivers.allegro_process import make_allegro_hand
-from tasa_data.drivers.fake.allegro import SimulatedAllegro
-from tasa_data.drivers.fake.can_link import INTERFACE, CanLinkBus, link_pair
+from tasa_data.drivers.allegro.can_link import INTERFACE, CanLinkBus, link_pair
+from tasa_data.drivers.allegro.driver import AllegroConfig
+from tasa_data.drivers.allegro.fake import SimulatedAllegro
+from tasa_data.drivers.allegro.process import make_allegro_hand
 from tasa_data.hand import DEFAULT_PROFILE
 
 GIL = AllegroConfig.gil_switch_interval_s  # the driver's default

@@ -22,9 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import parse_args, report
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler, PortHandler
 
-from tasa_data.drivers import dynamixel_protocol as dxp
-from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
-from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+from tasa_data.drivers.dynamixel import protocol as dxp
+from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig
+from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 from tasa_data.hand import DEFAULT_PROFILE
 
 IDS = tuple(range(1, DEFAULT_PROFILE.n_joints + 1))

@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import parse_args, report
 
-from tasa_data.drivers.fake.xela import FakeXelaServer
-from tasa_data.drivers.xela import XelaConfig, XelaStream
-from tasa_data.drivers.xela_map import resolve_fingertip_map
-from tasa_data.drivers.xela_protocol import parse_frame
+from tasa_data.drivers.xela.driver import XelaConfig, XelaStream
+from tasa_data.drivers.xela.fake import FakeXelaServer
+from tasa_data.drivers.xela.protocol import parse_frame
+from tasa_data.drivers.xela.taxel_map import resolve_fingertip_map
 from tasa_data.hand import DEFAULT_PROFILE
 
 STREAM_HZ = 100.0
@@ -36,7 +36,7 @@ LAYOUT_NAMES = {"per_tip": "two-sensor", "allegro368": "368-taxel"}
 
 _SERVER_CHILD = """
 import sys
-from tasa_data.drivers.fake.xela import FakeXelaServer
+from tasa_data.drivers.xela.fake import FakeXelaServer
 with FakeXelaServer(layout=sys.argv[1], rate_hz=float(sys.argv[2])) as srv:
     print(srv.url, flush=True)
     sys.stdin.read()  # runs until the parent closes our stdin

@@ -232,7 +232,7 @@ class HandSafetyMonitor:
     """Reads what the simulated hand received, on the `hand-safety` thread: PWM caps and torque-off times."""
 
     def __init__(self, allegro: Any, caps: np.ndarray, watchdog_s: float, poll_s: float = 0.2) -> None:
-        from tasa_data.drivers import allegro_protocol as proto
+        from tasa_data.drivers.allegro import protocol as proto
 
         self.allegro = allegro
         self.caps = np.asarray(caps, dtype=np.int64)

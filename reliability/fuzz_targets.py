@@ -104,7 +104,7 @@ class ReplySerial:
 
 
 def _position_bytes(counts: int) -> bytes:
-    from tasa_data.drivers import dynamixel_protocol as dxp
+    from tasa_data.drivers.dynamixel import protocol as dxp
 
     return dxp.to_int32(counts).to_bytes(4, "little", signed=True)
 
@@ -119,8 +119,8 @@ class LeaderReplyHarness:
     """
 
     def __init__(self, profile: HandProfile = DEFAULT_PROFILE) -> None:
-        from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
-        from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+        from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig
+        from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
         cfg = DynamixelLeaderConfig(
             port="fuzz", read_hz=0, max_consecutive_failures=10**9, max_stale_s=1e9, latency_timer_ms=1.0
@@ -149,7 +149,7 @@ class LeaderReplyHarness:
 
 def dynamixel_status_target(profile: HandProfile = DEFAULT_PROFILE, seed: int = 0) -> Target:
     """Sync Read replies into the leader driver, through dynamixel-sdk, as `read_once()` sees them."""
-    from tasa_data.drivers import dynamixel_protocol as dxp
+    from tasa_data.drivers.dynamixel import protocol as dxp
 
     h = LeaderReplyHarness(profile)
     ids = h.ids
@@ -179,7 +179,7 @@ def dynamixel_status_target(profile: HandProfile = DEFAULT_PROFILE, seed: int = 
 
 def dynamixel_packets_target(seed: int = 0) -> Target:
     """The incremental Protocol 2.0 parser, fed in random chunks; every packet out must round-trip."""
-    from tasa_data.drivers import dynamixel_protocol as dxp
+    from tasa_data.drivers.dynamixel import protocol as dxp
 
     rng = random.Random(seed)
     seeds = [
@@ -220,8 +220,8 @@ def dynamixel_packets_target(seed: int = 0) -> Target:
 
 def dynamixel_fake_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
     """Instructions into the fake servo chain (parser + handler); a fresh chain every 500 inputs."""
-    from tasa_data.drivers import dynamixel_protocol as dxp
-    from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+    from tasa_data.drivers.dynamixel import protocol as dxp
+    from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
     ids = tuple(range(1, profile.n_joints + 1))
     seeds = [
@@ -298,7 +298,7 @@ def decode_can_input(data: bytes):
 
 def decode_hand_frame(msg, device_id: int = 0) -> str:
     """What the driver makes of one frame from the hand (its id dispatch, with the protocol's decoders)."""
-    from tasa_data.drivers import allegro_protocol as proto
+    from tasa_data.drivers.allegro import protocol as proto
 
     if msg.is_error_frame:
         return "rejected:error_frame"
@@ -333,7 +333,7 @@ def decode_hand_frame(msg, device_id: int = 0) -> str:
 
 
 def _allegro_seeds() -> list[bytes]:
-    from tasa_data.drivers import allegro_protocol as proto
+    from tasa_data.drivers.allegro import protocol as proto
 
     msgs = [proto.frame(proto.FINGER_POSE + f, proto.encode_finger_pose((0.1 * f, -0.2, 0.5, 1.0))) for f in range(4)]
     msgs += [
@@ -350,7 +350,7 @@ def _allegro_seeds() -> list[bytes]:
 
 def allegro_frames_target() -> Target:
     """Frames from the hand through the protocol decoders."""
-    from tasa_data.drivers.allegro_protocol import AllegroFrameError, UnsupportedHardwareError
+    from tasa_data.drivers.allegro.protocol import AllegroFrameError, UnsupportedHardwareError
 
     def run(data: bytes) -> str:
         msg = decode_can_input(data)
@@ -368,7 +368,7 @@ def allegro_fake_rx_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
     """Host frames into the simulated hand's receive path (not started: nothing is sent back)."""
     import time
 
-    from tasa_data.drivers.fake.allegro import SimulatedAllegro
+    from tasa_data.drivers.allegro.fake import SimulatedAllegro
     from tasa_data.hand import PWM_GLOBAL_MAX
 
     sim = SimulatedAllegro("fuzz-unused", interface="virtual", profile=profile, answer_rtr=False)
@@ -396,7 +396,7 @@ _XELA_VARIANTS = {ord("P"): ("per_tip", False), ord("C"): ("per_tip", True), ord
 
 def xela_seeds(profile: HandProfile = DEFAULT_PROFILE) -> list[bytes]:
     """Frames as the fake server sends them (each fault kind too), prefixed with the layout selector."""
-    from tasa_data.drivers.fake.xela import FakeXelaServer
+    from tasa_data.drivers.xela.fake import FakeXelaServer
 
     out = []
     for sel, (layout, calibrated) in _XELA_VARIANTS.items():
@@ -413,8 +413,8 @@ def xela_seeds(profile: HandProfile = DEFAULT_PROFILE) -> list[bytes]:
 
 
 def xela_frames_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
-    from tasa_data.drivers.xela_map import resolve_fingertip_map
-    from tasa_data.drivers.xela_protocol import COUNT_MAX, XelaFrameError, parse_frame
+    from tasa_data.drivers.xela.protocol import COUNT_MAX, XelaFrameError, parse_frame
+    from tasa_data.drivers.xela.taxel_map import resolve_fingertip_map
 
     maps = {layout: resolve_fingertip_map(layout, profile) for layout, _ in _XELA_VARIANTS.values()}
     shape = profile.tactile_shape

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from tasa_data.drivers.allegro_cli import main
+from tasa_data.drivers.allegro.cli import main
 
 _ids = itertools.count()
 

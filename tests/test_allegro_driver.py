@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from tasa_data.drivers import allegro_protocol as p
-from tasa_data.drivers.allegro import (
+from tasa_data.drivers.allegro import protocol as p
+from tasa_data.drivers.allegro.driver import (
     AllegroConfig,
     AllegroConfigError,
     AllegroConnectError,
@@ -18,8 +18,8 @@ from tasa_data.drivers.allegro import (
     AllegroWatchdogError,
     UnsupportedHardwareError,
 )
+from tasa_data.drivers.allegro.fake import SimulatedAllegro
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.fake.allegro import SimulatedAllegro
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER
 
 N = len(DEFAULT_PROFILE.all_joint_names)

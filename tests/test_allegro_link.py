@@ -8,8 +8,8 @@ import time
 import can
 import pytest
 
-from tasa_data.drivers.fake import can_link
-from tasa_data.drivers.fake.can_link import CanLinkBus, link_pair
+from tasa_data.drivers.allegro import can_link
+from tasa_data.drivers.allegro.can_link import CanLinkBus, link_pair
 
 
 def wait_for(cond, timeout=10.0, what="condition"):

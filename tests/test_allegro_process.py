@@ -19,8 +19,9 @@ import can
 import numpy as np
 import pytest
 
-from tasa_data.drivers import allegro_protocol as p
-from tasa_data.drivers.allegro import (
+from tasa_data.drivers.allegro import protocol as p
+from tasa_data.drivers.allegro.can_link import link_pair
+from tasa_data.drivers.allegro.driver import (
     AllegroBusError,
     AllegroConfig,
     AllegroConfigError,
@@ -28,10 +29,9 @@ from tasa_data.drivers.allegro import (
     AllegroWatchdogError,
     UnsupportedHardwareError,
 )
-from tasa_data.drivers.allegro_process import AllegroHandProcess, make_allegro_hand, resolve_isolation
+from tasa_data.drivers.allegro.fake import SimulatedAllegro
+from tasa_data.drivers.allegro.process import AllegroHandProcess, make_allegro_hand, resolve_isolation
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.fake.allegro import SimulatedAllegro
-from tasa_data.drivers.fake.can_link import link_pair
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER
 
 N = len(DEFAULT_PROFILE.all_joint_names)
@@ -385,8 +385,8 @@ def test_a_killed_pd_process_is_reported_by_error(link):
 _CALLER = textwrap.dedent(
     """
     import sys, time
-    from tasa_data.drivers.allegro import AllegroConfig
-    from tasa_data.drivers.allegro_process import AllegroHandProcess
+    from tasa_data.drivers.allegro.driver import AllegroConfig
+    from tasa_data.drivers.allegro.process import AllegroHandProcess
     drv, peer = sys.argv[1], sys.argv[2]
     cfg = AllegroConfig(interface="tasa_link", channel=drv, bus_kwargs={"peer": peer}, pd_isolation="process",
                         watchdog_s=0.5, connect_timeout_s=5.0, realtime_priority=0)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from tasa_data.drivers import allegro_protocol as p
+from tasa_data.drivers.allegro import protocol as p
 from tasa_data.hand import JOINTS_PER_FINGER
 
 

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tasa_data.drivers.allegro import AllegroConfig, AllegroHand
-from tasa_data.drivers.fake.allegro import SimulatedAllegro
+from tasa_data.drivers.allegro.driver import AllegroConfig, AllegroHand
+from tasa_data.drivers.allegro.fake import SimulatedAllegro
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER
 
 N = len(DEFAULT_PROFILE.all_joint_names)

@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from tasa_data.drivers.calibrate_cli import main as calibrate_main
-from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
-from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
-from tasa_data.drivers.leader_calibration import LeaderCalibration, LeaderCalibrationError, calibrate
+from tasa_data.drivers.dynamixel.calibration import LeaderCalibration, LeaderCalibrationError, calibrate
+from tasa_data.drivers.dynamixel.cli import main as calibrate_main
+from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig
+from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 from tasa_data.hand import DEFAULT_PROFILE
 
 P = DEFAULT_PROFILE

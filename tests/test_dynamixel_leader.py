@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tasa_data.drivers import dynamixel_protocol as dxp
-from tasa_data.drivers.dynamixel_leader import (
+from tasa_data.drivers.dynamixel import protocol as dxp
+from tasa_data.drivers.dynamixel.driver import (
     DynamixelConfigError,
     DynamixelError,
     DynamixelLeader,
@@ -21,8 +21,8 @@ from tasa_data.drivers.dynamixel_leader import (
     LeaderReadError,
     LeaderSample,
 )
+from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 from tasa_data.drivers.errors import DriverConfigError, DriverError
-from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
 from tasa_data.hand import DEFAULT_PROFILE
 
 N = DEFAULT_PROFILE.n_joints

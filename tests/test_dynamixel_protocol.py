@@ -8,8 +8,8 @@ from dynamixel_sdk import PacketHandler
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tasa_data.drivers import dynamixel_protocol as dxp
-from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+from tasa_data.drivers.dynamixel import protocol as dxp
+from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
 # hardware.md section 2: sync read of address 132, 4 bytes, IDs 1 and 2; ID 1's reply holding 2048.
 SYNC_READ_VECTOR = bytes.fromhex("FF FF FD 00 FE 09 00 82 84 00 04 00 01 02 CE FA")

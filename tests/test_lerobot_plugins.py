@@ -229,7 +229,7 @@ def test_differently_seeded_devices_get_their_own_worlds(tmp_path):
 
 
 def test_leader_calibration_on_sim_is_non_interactive_and_saved(tmp_path):
-    from tasa_data.drivers.leader_calibration import LeaderCalibration
+    from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
     from tasa_data.lerobot_devices.tasa_leader import TasaLeader
 
     _, teleop_cfg = _configs(tmp_path, seed=30)
@@ -314,7 +314,7 @@ def test_real_rig_flags_reach_the_driver_configs():
 
 def test_real_rig_without_devices_fails_clearly_and_leaves_nothing_running(tmp_path):
     from tasa_data.drivers.errors import DeviceNotFoundError
-    from tasa_data.drivers.xela import XelaConfig
+    from tasa_data.drivers.xela.driver import XelaConfig
     from tasa_data.lerobot_devices.config_tasa_follower import TasaFollowerConfig
     from tasa_data.lerobot_devices.config_tasa_leader import TasaLeaderConfig
     from tasa_data.lerobot_devices.tasa_follower import TasaFollower

@@ -116,7 +116,7 @@ def test_stock_record_writes_a_dataset_lerobot_loads(tmp_path):
 
 @pytest.mark.e2e
 def test_lerobot_calibrate_entry_calibrates_the_simulated_leader(tmp_path):
-    from tasa_data.drivers.leader_calibration import LeaderCalibration
+    from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
 
     entry = [sys.executable, "-m", "tasa_data.lerobot_devices.calibrate"]
     r = run([*entry, *PLUGINS[4:], "--teleop.id=lab"], tmp_path)

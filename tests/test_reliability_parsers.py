@@ -22,10 +22,10 @@ if str(ROOT) not in sys.path:
 
 from reliability import fuzz_targets as ft  # noqa: E402
 from tasa_data.datasets import sidecar  # noqa: E402
-from tasa_data.drivers import allegro_protocol as proto  # noqa: E402
-from tasa_data.drivers import dynamixel_protocol as dxp  # noqa: E402
-from tasa_data.drivers.fake.xela import FakeXelaServer  # noqa: E402
-from tasa_data.drivers.xela_protocol import XelaFrameError, parse_frame  # noqa: E402
+from tasa_data.drivers.allegro import protocol as proto  # noqa: E402
+from tasa_data.drivers.dynamixel import protocol as dxp  # noqa: E402
+from tasa_data.drivers.xela.fake import FakeXelaServer  # noqa: E402
+from tasa_data.drivers.xela.protocol import XelaFrameError, parse_frame  # noqa: E402
 from tasa_data.hand import DEFAULT_PROFILE  # noqa: E402
 
 FEW = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])

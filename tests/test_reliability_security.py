@@ -195,7 +195,7 @@ class _OversizeServer:
     def __init__(self, big_bytes: int) -> None:
         from websockets.sync.server import serve
 
-        from tasa_data.drivers.fake.xela import FakeXelaServer
+        from tasa_data.drivers.xela.fake import FakeXelaServer
 
         self._frames = FakeXelaServer()
         self._big = "x" * big_bytes
@@ -229,7 +229,7 @@ class _OversizeServer:
 
 
 def test_xela_client_refuses_an_oversized_message_and_keeps_streaming():
-    from tasa_data.drivers.xela import XelaConfig, XelaStream
+    from tasa_data.drivers.xela.driver import XelaConfig, XelaStream
 
     server = _OversizeServer(big_bytes=256 * 1024)
     stream = XelaStream(XelaConfig(url=server.url, max_message_bytes=64 * 1024, reconnect_min_s=0.05))

@@ -14,10 +14,10 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig, LeaderSample
-from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
-from tasa_data.drivers.fake.xela import FakeXelaServer
-from tasa_data.drivers.xela import TactileSample, XelaConfig, XelaStream
+from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig, LeaderSample
+from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
+from tasa_data.drivers.xela.driver import TactileSample, XelaConfig, XelaStream
+from tasa_data.drivers.xela.fake import FakeXelaServer
 from tasa_data.hand import DEFAULT_PROFILE
 from tasa_data.recorders.camera import CameraConfig, CameraFrame, FakeCamera, OpenCVCameraAdapter
 from tasa_data.sim.rig import SimRig

@@ -23,9 +23,9 @@ def _wait(cond, timeout=10.0, step=0.02):
 
 @pytest.mark.e2e
 def test_real_drivers_run_against_the_simulated_rig():
-    from tasa_data.drivers.allegro import AllegroHand
-    from tasa_data.drivers.dynamixel_leader import DynamixelLeader
-    from tasa_data.drivers.xela import XelaStream
+    from tasa_data.drivers.allegro.driver import AllegroHand
+    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
+    from tasa_data.drivers.xela.driver import XelaStream
 
     with SimRig(seed=3) as rig:
         other = SimRig(seed=4)

@@ -7,8 +7,8 @@ import re
 
 import pytest
 
-from tasa_data.drivers.xela_cli import main
-from tasa_data.drivers.xela_map import resolve_fingertip_map
+from tasa_data.drivers.xela.cli import main
+from tasa_data.drivers.xela.taxel_map import resolve_fingertip_map
 from tasa_data.hand import DEFAULT_PROFILE
 
 P = DEFAULT_PROFILE

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tasa_data.drivers.errors import DriverConfigError, DriverError
-from tasa_data.drivers.xela_map import (
+from tasa_data.drivers.xela.protocol import REJECT_REASONS, XelaFrame, XelaFrameError, parse_frame
+from tasa_data.drivers.xela.taxel_map import (
     PAD_TAXELS,
     PADS_PER_FINGER,
     PALM_PAD_TAXELS,
@@ -22,7 +23,6 @@ from tasa_data.drivers.xela_map import (
     allegro368_total_taxels,
     resolve_fingertip_map,
 )
-from tasa_data.drivers.xela_protocol import REJECT_REASONS, XelaFrame, XelaFrameError, parse_frame
 from tasa_data.hand import ALLEGRO_FINGERS, DEFAULT_PROFILE, FOUR_FINGER_PROFILE
 
 P = DEFAULT_PROFILE

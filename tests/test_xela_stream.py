@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.fake.xela import FakeXelaServer
-from tasa_data.drivers.xela import (
+from tasa_data.drivers.xela.driver import (
     XelaBaselineError,
     XelaConfig,
     XelaConfigError,
     XelaConnectionError,
     XelaStream,
 )
+from tasa_data.drivers.xela.fake import FakeXelaServer
 from tasa_data.hand import DEFAULT_PROFILE
 
 P = DEFAULT_PROFILE

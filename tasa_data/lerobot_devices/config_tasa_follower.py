@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 from lerobot.robots.config import RobotConfig
 
-from tasa_data.drivers.allegro import AllegroConfig
-from tasa_data.drivers.xela import XelaConfig
+from tasa_data.drivers.allegro.driver import AllegroConfig
+from tasa_data.drivers.xela.driver import XelaConfig
 from tasa_data.lerobot_devices.shared_sim import SimRigSpec
 
 RIG_KINDS = ("real", "sim")

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.teleoperators.config import TeleoperatorConfig
 
-from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
+from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
 from tasa_data.lerobot_devices.shared_sim import SimRigSpec
 
 RIG_KINDS = ("real", "sim")

@@ -86,8 +86,8 @@ class TasaFollower(Robot):
         return None if self._lease is None else self._lease.sim
 
     def _build(self) -> None:
-        from tasa_data.drivers.allegro_process import make_allegro_hand
-        from tasa_data.drivers.xela import XelaStream
+        from tasa_data.drivers.allegro.process import make_allegro_hand
+        from tasa_data.drivers.xela.driver import XelaStream
 
         c = self.config
         if c.rig == "sim":

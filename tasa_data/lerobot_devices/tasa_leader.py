@@ -22,9 +22,9 @@ import numpy as np
 from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
+from tasa_data.drivers.dynamixel.calibration import LeaderCalibrationError
+from tasa_data.drivers.dynamixel.calibration import average_leader_angles as _average_leader_angles
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.leader_calibration import LeaderCalibrationError
-from tasa_data.drivers.leader_calibration import average_leader_angles as _average_leader_angles
 from tasa_data.hand import HandProfile, get_profile
 from tasa_data.lerobot_devices.config_tasa_leader import TasaLeaderConfig
 from tasa_data.lerobot_devices.exit_guard import disconnect_at_exit
@@ -115,7 +115,7 @@ class TasaLeader(Teleoperator):
         return self.calibration_dir / f"{self.id or 'default'}{CALIBRATION_SUFFIX}"
 
     def _build(self) -> None:
-        from tasa_data.drivers.dynamixel_leader import DynamixelLeader
+        from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
         c = self.config
         if c.rig == "sim":
@@ -178,7 +178,7 @@ class TasaLeader(Teleoperator):
         """
         if self.leader is None:
             raise LeaderTeleopError(f"{self} is not connected: connect(calibrate=False) first")
-        from tasa_data.drivers.leader_calibration import calibrate as fit_calibration
+        from tasa_data.drivers.dynamixel.calibration import calibrate as fit_calibration
 
         c, profile = self.config, self.profile
         pose = profile.home_pose.copy()

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from tasa_data.datasets.sidecar import CameraSpec
-from tasa_data.drivers.allegro import AllegroConfig
-from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
-from tasa_data.drivers.xela import XelaConfig
+from tasa_data.drivers.allegro.driver import AllegroConfig
+from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
+from tasa_data.drivers.xela.driver import XelaConfig
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 from tasa_data.recorders.board import SampleBoard, SlotSpec
 from tasa_data.recorders.camera import CameraConfig
@@ -156,7 +156,7 @@ def backends(device: str) -> tuple[str, ...]:
 
 # ----- real -----
 def _leader_real(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel_leader import DynamixelLeader
+    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
     if not cfg.calibration_path:
         raise RigError(
@@ -166,13 +166,13 @@ def _leader_real(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_real(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro_process import make_allegro_hand
+    from tasa_data.drivers.allegro.process import make_allegro_hand
 
     return make_allegro_hand(cfg, profile=ctx.profile)  # the PD loop in its own process (pd_isolation)
 
 
 def _xela_real(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.xela import XelaStream
+    from tasa_data.drivers.xela.driver import XelaStream
 
     return XelaStream(cfg, profile=ctx.profile)
 
@@ -184,7 +184,7 @@ FAKE_ALLEGRO_WATCHDOG_S = 1.0
 
 def fake_leader_calibration(profile: HandProfile, ids: tuple[int, ...]):
     """An identity leader calibration (leader angle = follower angle), for fake rigs."""
-    from tasa_data.drivers.leader_calibration import LeaderCalibration
+    from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
 
     n = profile.n_joints
     return LeaderCalibration(
@@ -213,8 +213,8 @@ def scripted_operator(profile: HandProfile, seed: int = 0, amplitude: float = 0.
 
 
 def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel_leader import DynamixelLeader
-    from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
+    from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
     ids = cfg.resolved_ids(ctx.profile)
     chain = FakeDynamixelChain(ids, seed=ctx.seed)
@@ -230,9 +230,9 @@ def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
 def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
     import tempfile
 
-    from tasa_data.drivers.allegro_process import make_allegro_hand
-    from tasa_data.drivers.fake.allegro import SimulatedAllegro
-    from tasa_data.drivers.fake.can_link import INTERFACE, CanLinkBus
+    from tasa_data.drivers.allegro.can_link import INTERFACE, CanLinkBus
+    from tasa_data.drivers.allegro.fake import SimulatedAllegro
+    from tasa_data.drivers.allegro.process import make_allegro_hand
 
     channel = f"tasa-fake-{os.getpid()}-{next(_channel_ids)}"
     # The simulated hand listens on a CAN link (a socket), so the driver's PD loop runs in its own process as
@@ -254,8 +254,8 @@ def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
 
 
 def _xela_fake(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.fake.xela import FakeXelaServer
-    from tasa_data.drivers.xela import XelaStream
+    from tasa_data.drivers.xela.driver import XelaStream
+    from tasa_data.drivers.xela.fake import FakeXelaServer
 
     server = FakeXelaServer(layout="per_tip", rate_hz=100.0, profile=ctx.profile, seed=ctx.seed)
     server.start()
@@ -267,7 +267,7 @@ def _xela_fake(ctx: RigContext, cfg: XelaConfig):
 
 # ----- sim: the simulated world hands out the driver configs and seams -----
 def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel_leader import DynamixelLeader
+    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
     sim = ctx.get_sim()
     leader = DynamixelLeader(sim.leader_config(), serial=sim.leader_serial(), profile=ctx.profile)
@@ -278,7 +278,7 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro_process import make_allegro_hand
+    from tasa_data.drivers.allegro.process import make_allegro_hand
 
     cfg = ctx.get_sim().allegro_config()
     cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)  # the simulated hand is a Python thread too
@@ -286,7 +286,7 @@ def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.xela import XelaStream
+    from tasa_data.drivers.xela.driver import XelaStream
 
     return XelaStream(ctx.get_sim().xela_config(), profile=ctx.profile)
 

@@ -105,7 +105,7 @@ def _readers(streams: list[dict[str, Any]]) -> list[Callable[[np.ndarray, np.nda
 
             out.append(read_board)
         elif src["kind"] == "allegro":
-            from tasa_data.drivers.allegro_shm import SharedStateView
+            from tasa_data.drivers.allegro.shm import SharedStateView
 
             desc = src["allegro"]
             view = views.get(desc["fd"]) or views.setdefault(desc["fd"], SharedStateView(desc))

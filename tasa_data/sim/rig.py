@@ -101,10 +101,10 @@ class SimRig:
         self._gt_history: collections.deque[dict] = collections.deque([self._gt], maxlen=maxlen)
 
     def _build_fakes(self) -> None:
-        from tasa_data.drivers.fake.allegro import SimulatedAllegro
-        from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
-        from tasa_data.drivers.fake.xela import FakeXelaServer
-        from tasa_data.drivers.leader_calibration import LeaderCalibration
+        from tasa_data.drivers.allegro.fake import SimulatedAllegro
+        from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
+        from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
+        from tasa_data.drivers.xela.fake import FakeXelaServer
 
         prof = self.profile
         self.leader_ids = tuple(range(1, prof.n_joints + 1))
@@ -121,7 +121,7 @@ class SimRig:
         self.calibration_path = self.calibration.save(self._tmp / "leader_calibration.json")
         self.chain.set_position_source(self._leader_counts)
         if self.can_link:
-            from tasa_data.drivers.fake.can_link import CanLinkBus
+            from tasa_data.drivers.allegro.can_link import CanLinkBus
 
             self._link_bus = CanLinkBus(self._hand_socket)
         self.allegro = SimulatedAllegro(
@@ -295,7 +295,7 @@ class SimRig:
     # ----- what the recorder builds its drivers from -----
     def leader_config(self):
         """DynamixelLeaderConfig for the fake chain (use with `leader_serial()`)."""
-        from tasa_data.drivers.dynamixel_leader import DynamixelLeaderConfig
+        from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
 
         return DynamixelLeaderConfig(
             port="sim://leader", baudrate=_LEADER_BAUD, ids=self.leader_ids, read_hz=200.0,
@@ -313,10 +313,10 @@ class SimRig:
         The watchdog is looser than a real rig's (15 ms): the simulated hand's thread shares a possibly
         loaded host with the world, and a late frame here is the host's fault, not a cable's.
         """
-        from tasa_data.drivers.allegro import AllegroConfig
+        from tasa_data.drivers.allegro.driver import AllegroConfig
 
         if self.can_link:
-            from tasa_data.drivers.fake.can_link import INTERFACE
+            from tasa_data.drivers.allegro.can_link import INTERFACE
 
             return AllegroConfig(
                 interface=INTERFACE, channel=self.channel, bus_kwargs={"peer": self._hand_socket},
@@ -328,7 +328,7 @@ class SimRig:
 
     def xela_config(self):
         """XelaConfig pointing at this rig's fake XELA server (start the rig first: the port is chosen then)."""
-        from tasa_data.drivers.xela import XelaConfig
+        from tasa_data.drivers.xela.driver import XelaConfig
 
         return XelaConfig(url=self.xela.url, fingertip_map="per_tip")
 

@@ -40,10 +40,10 @@ import numpy as np
 import serial as pyserial
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler, PortHandler
 
-from tasa_data.drivers import dynamixel_protocol as dxp
-from tasa_data.drivers.dynamixel_protocol import DynamixelError
+from tasa_data.drivers.dynamixel import protocol as dxp
+from tasa_data.drivers.dynamixel.calibration import LeaderCalibration, LeaderCalibrationError, calibrate
+from tasa_data.drivers.dynamixel.protocol import DynamixelError
 from tasa_data.drivers.errors import DeviceNotFoundError, DriverConfigError, StreamStaleError
-from tasa_data.drivers.leader_calibration import LeaderCalibration, LeaderCalibrationError, calibrate
 from tasa_data.drivers.listeners import Listeners
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 

@@ -33,15 +33,7 @@ from websockets.uri import parse_uri
 
 from tasa_data.drivers.errors import DeviceNotFoundError
 from tasa_data.drivers.listeners import Listeners
-from tasa_data.drivers.xela_map import (
-    PRESETS,
-    FingertipMap,
-    TipSource,
-    XelaConfigError,
-    XelaError,
-    resolve_fingertip_map,
-)
-from tasa_data.drivers.xela_protocol import (
+from tasa_data.drivers.xela.protocol import (
     DEFAULT_DROPOUT_FRACTION,
     DEFAULT_DROPOUT_LEVEL,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -49,6 +41,14 @@ from tasa_data.drivers.xela_protocol import (
     XelaFrame,
     XelaFrameError,
     parse_frame,
+)
+from tasa_data.drivers.xela.taxel_map import (
+    PRESETS,
+    FingertipMap,
+    TipSource,
+    XelaConfigError,
+    XelaError,
+    resolve_fingertip_map,
 )
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from tasa_data.drivers.dynamixel_protocol import RAD_PER_COUNT, DynamixelError
+from tasa_data.drivers.dynamixel.protocol import RAD_PER_COUNT, DynamixelError
 from tasa_data.hand import HandProfile
 
 CALIBRATION_FORMAT = 1

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tasa_data.cli import CliError, run_main
-from tasa_data.drivers.xela import XelaConfig, XelaConnectionError, XelaError, XelaStream
-from tasa_data.drivers.xela_map import FingertipMap
+from tasa_data.drivers.xela.driver import XelaConfig, XelaConnectionError, XelaError, XelaStream
+from tasa_data.drivers.xela.taxel_map import FingertipMap
 from tasa_data.hand import AXES, HandProfile, get_profile
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ class XelaCheckConfig:
 
 def demo_press_source(profile: HandProfile, start_s: float, period_s: float = 2.0) -> Callable[[float], np.ndarray]:
     """A fake source whose press (+z on the middle taxel of one tip) moves to the next tip every period."""
-    from tasa_data.drivers.fake.xela import resting_source
+    from tasa_data.drivers.xela.fake import resting_source
 
     rest = resting_source(profile)
     centre = profile.taxels_per_tip // 2
@@ -179,7 +179,7 @@ class _SensorScan:
     def feed(self, message: str | bytes) -> None:
         import json
 
-        from tasa_data.drivers.xela_protocol import XelaFrameError, decode_sensor
+        from tasa_data.drivers.xela.protocol import XelaFrameError, decode_sensor
 
         try:
             doc = json.loads(message)
@@ -284,7 +284,7 @@ def check(cfg: XelaCheckConfig) -> int:
     if not cfg.fake:
         return run(cfg, profile, cfg.xela.url)
 
-    from tasa_data.drivers.fake.xela import LAYOUTS, FakeXelaServer
+    from tasa_data.drivers.xela.fake import LAYOUTS, FakeXelaServer
 
     layout = cfg.fake_layout or (cfg.xela.fingertip_map if cfg.xela.fingertip_map in LAYOUTS else "per_tip")
     if layout not in LAYOUTS:

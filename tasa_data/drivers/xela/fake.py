@@ -24,7 +24,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
-from tasa_data.drivers.xela_map import FingertipMap, allegro368_total_taxels, resolve_fingertip_map
+from tasa_data.drivers.xela.taxel_map import FingertipMap, allegro368_total_taxels, resolve_fingertip_map
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
 
 log = logging.getLogger(__name__)

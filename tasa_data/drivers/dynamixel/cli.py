@@ -19,14 +19,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tasa_data.cli import CliError, run_main
-from tasa_data.drivers.dynamixel_leader import DynamixelLeader, DynamixelLeaderConfig
-from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.leader_calibration import (
+from tasa_data.drivers.dynamixel.calibration import (
     LeaderCalibration,
     LeaderCalibrationError,
     average_leader_angles,
     calibrate,
 )
+from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig
+from tasa_data.drivers.errors import DriverError
 from tasa_data.hand import HandProfile, get_profile
 
 PROG = "tasa-calibrate"
@@ -75,7 +75,7 @@ def _per_joint(values: list[float] | None, n: int, name: str, default: float) ->
 
 def _fake_leader(cfg: CalibrateConfig, profile: HandProfile, pose: np.ndarray, signs: np.ndarray):
     """A fake chain whose leader was assembled with random right-angle offsets and whole turns, held in `pose`."""
-    from tasa_data.drivers.fake.dynamixel import FakeDynamixelChain
+    from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
     ids = cfg.leader.resolved_ids(profile)
     rng = np.random.default_rng(cfg.fake_seed)

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tasa_data.cli import CliError, run_subcommands
-from tasa_data.drivers.allegro import AllegroConfig, AllegroError, AllegroHand, send_off
-from tasa_data.drivers.allegro_process import make_allegro_hand
+from tasa_data.drivers.allegro.driver import AllegroConfig, AllegroError, AllegroHand, send_off
+from tasa_data.drivers.allegro.process import make_allegro_hand
 from tasa_data.hand import ALLEGRO_FINGERS, JOINTS_PER_FINGER, HandProfile
 
 SIMULATED_WATCHDOG_S = 0.25
@@ -112,7 +112,7 @@ def _simulated(cfg: AllegroCliConfig) -> Iterator[None]:
         return
     if cfg.interface != "virtual":
         raise CliError(f"--simulate=true needs --interface=virtual (got {cfg.interface!r})")
-    from tasa_data.drivers.fake.allegro import SimulatedAllegro
+    from tasa_data.drivers.allegro.fake import SimulatedAllegro
 
     # Start away from home (all joints at 0, clipped to the limits) so `home` has something to do.
     profile = HandProfile(handedness=cfg.handedness)  # type: ignore[arg-type]

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import serial
 
-from tasa_data.drivers import dynamixel_protocol as dxp
+from tasa_data.drivers.dynamixel import protocol as dxp
 
 # Control table size modelled (covers every address the leader driver uses).
 TABLE_SIZE = 256

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from tasa_data.drivers import allegro_protocol as proto
-from tasa_data.drivers.allegro_protocol import (
+from tasa_data.drivers.allegro import protocol as proto
+from tasa_data.drivers.allegro.protocol import (
     AllegroError,
     AllegroFrameError,
     HandInfo,
@@ -96,7 +96,7 @@ class AllegroConfig:
     bus_kwargs: dict[str, str] = field(default_factory=dict)
     # Where the PD loop runs: "process" (its own process, so no thread of the recorder can hold the GIL it
     # needs), "thread" (a thread of this process), or "auto": a process unless the bus object is passed in or
-    # the interface only exists inside this process ("virtual"). See tasa_data.drivers.allegro_process.
+    # the interface only exists inside this process ("virtual"). See tasa_data.drivers.allegro.process.
     pd_isolation: str = "auto"
     # Allegro device id (0..3), the low two bits of every wire id; 0 unless the hand was reconfigured.
     device_id: int = 0

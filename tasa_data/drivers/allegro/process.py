@@ -29,8 +29,8 @@ import threading
 import time
 from multiprocessing.connection import Connection
 
-from tasa_data.drivers import allegro as _allegro
-from tasa_data.drivers.allegro import (
+from tasa_data.drivers.allegro import driver as _allegro
+from tasa_data.drivers.allegro.driver import (
     IN_PROCESS_INTERFACES,
     AllegroBusError,
     AllegroConfig,
@@ -39,7 +39,7 @@ from tasa_data.drivers.allegro import (
     AllegroError,
     AllegroHand,
 )
-from tasa_data.drivers.allegro_shm import (
+from tasa_data.drivers.allegro.shm import (
     _PWM,
     _Q,
     _QD,
@@ -465,5 +465,5 @@ class AllegroHandProcess(AllegroHand):
         return out
 
 
-if __name__ == "__main__":  # the PD process: `python -m tasa_data.drivers.allegro_process FD`
+if __name__ == "__main__":  # the PD process: `python -m tasa_data.drivers.allegro.process FD`
     _child_main(Connection(int(sys.argv[1])))

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from tasa_data.drivers.xela_map import FingertipMap, XelaError, resolve_fingertip_map
+from tasa_data.drivers.xela.taxel_map import FingertipMap, XelaError, resolve_fingertip_map
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
 
 # Raw XELA counts are unsigned 16-bit.

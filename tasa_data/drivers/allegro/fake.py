@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from tasa_data.drivers import allegro_protocol as proto
+from tasa_data.drivers.allegro import protocol as proto
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER, PWM_GLOBAL_MAX, HandProfile
 
 ExternalTorque = Callable[[np.ndarray, np.ndarray], np.ndarray]
