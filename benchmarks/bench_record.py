@@ -78,7 +78,8 @@ def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: floa
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
     from tasa_data.recorders.episode import EpisodeBuffer
-    from tasa_data.recorders.rig import Rig, RigConfig
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
     from tasa_data.recorders.session import RecordingSession, SessionSettings
     from tasa_data.recorders.sync import relative_sleep_run
 
@@ -197,7 +198,7 @@ def _pass_figures(p: dict, tag: str) -> list[tuple]:
 
 def main() -> int:
     args = parse_args(__doc__.splitlines()[0])
-    from tasa_data.recorders.rig import simrig_class
+    from tasa_data.recorders.rig_context import simrig_class
 
     episode_s = 10.0 if args.quick else 20.0
     passes = []

@@ -8,7 +8,7 @@ episode (recording resumes after the previous kill), then kills it (SIGKILL, or 
 four) after a random delay that lands in the baseline capture, the middle of an episode or its save.
 Right after the recorder reports an episode saved, the harness reads that episode back from the
 dataset and keeps a hash of its frames. After each kill it checks that every episode reported saved is
-still there and hashes the same after the repair that the next start runs (`tasa_data.datasets.writer
+still there and hashes the same after the repair that the next start runs (`tasa_data.datasets.repair
 .repair`), that stock `LeRobotDataset` loads the dataset with one episode per sidecar record, and that
 `tasa-dataset check` passes (in-process every trial, through the CLI every `--cli_check_every`).
 """
@@ -125,7 +125,7 @@ def verify(root: Path, kept: dict[int, tuple[str, int]], cli_check: bool) -> lis
 
     from tasa_data.datasets import sidecar
     from tasa_data.datasets.check import check_dataset
-    from tasa_data.datasets.writer import repair
+    from tasa_data.datasets.repair import repair
 
     problems = []
     repair(root)

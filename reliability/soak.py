@@ -139,7 +139,8 @@ def run_session(
     from tasa_data.datasets.tasks import get_task
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
-    from tasa_data.recorders.rig import Rig, RigConfig
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
     from tasa_data.recorders.session import RecordingSession, SessionSettings
 
     task = get_task("self_touch")

@@ -19,6 +19,10 @@ from tasa_data.log import setup_logging
 log = logging.getLogger(__name__)
 
 
+# A subcommand of `run_subcommands`: (config class, function run with the parsed config, one-line help).
+Subcommand = tuple[type, Callable[[Any], int | None], str]
+
+
 class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
@@ -34,12 +38,13 @@ def _root_message(e: BaseException) -> str:
     """The most specific message in an exception chain (draccus wraps a config's own ValueError)."""
     messages = []
     seen: set[int] = set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        text = str(e).strip()
+    link: BaseException | None = e
+    while link is not None and id(link) not in seen:
+        seen.add(id(link))
+        text = str(link).strip()
         if text:
             messages.append(text.splitlines()[-1])
-        e = e.__cause__ or e.__context__
+        link = link.__cause__ or link.__context__
     if not messages:
         return "invalid arguments"
     # draccus' own wrapper says only "Couldn't instantiate ...": the config's reason is deeper.
@@ -127,7 +132,7 @@ def run_main[T](
 
 
 def run_subcommands(
-    commands: dict[str, tuple[type, Callable[[Any], int | None], str]],
+    commands: dict[str, Subcommand],
     prog: str,
     argv: Sequence[str] | None = None,
     dict_fields: Sequence[str] = (),

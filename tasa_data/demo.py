@@ -23,11 +23,23 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, TypedDict
+
+if TYPE_CHECKING:
+    from tasa_data.evaluation.demo_steps import DemoArtifacts
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 PENCIL_RECORD_CONDITION = {"diameter": 0.7, "angle": -20}
+
+
+class DemoResults(TypedDict, total=False):
+    """What the steps hand on to the next ones: the trained checkpoints, then the evaluation's files."""
+
+    selftouch_ckpt: Path
+    motion_ckpts: dict[str, Path]
+    artifacts: DemoArtifacts
 
 
 @dataclass
@@ -45,7 +57,7 @@ class DemoPlan:
     selftouch_epochs: int = 150
     motion_epochs: int = 150
     trials: int = 3
-    results: dict[str, object] = field(default_factory=dict)
+    results: DemoResults = field(default_factory=DemoResults)
 
     @classmethod
     def quick(cls, out: Path) -> DemoPlan:
@@ -209,7 +221,7 @@ def run(plan: DemoPlan) -> DemoPlan:
     t_start = time.monotonic()
     for i, step in enumerate(STEPS, start=1):
         t0 = time.monotonic()
-        _say(f"\n[demo {i}/{len(STEPS)}] {step.__doc__.splitlines()[0]}")
+        _say(f"\n[demo {i}/{len(STEPS)}] {(step.__doc__ or step.__name__).splitlines()[0]}")
         step(plan)
         _say(f"[demo {i}/{len(STEPS)}] {step.__name__} done in {time.monotonic() - t0:.0f} s")
     arts = plan.results.get("artifacts")

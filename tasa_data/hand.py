@@ -126,7 +126,7 @@ class HandProfile:
     @cached_property
     def joint_limits_all(self) -> np.ndarray:
         """(16, 2) lower/upper limits in rad for this handedness, bus order."""
-        rows = []
+        rows: list[tuple[float, float]] = []
         for finger in ALLEGRO_FINGERS:
             rows.extend(_LIMITS_RIGHT_THUMB if finger == "thumb" else _LIMITS_RIGHT_FINGER)
         limits = np.asarray(rows, dtype=np.float64)
@@ -154,7 +154,7 @@ class HandProfile:
     @cached_property
     def pwm_caps_all(self) -> np.ndarray:
         """(16,) per-joint PWM caps (V4 at 12 V), bus order."""
-        caps = []
+        caps: list[int] = []
         for finger in ALLEGRO_FINGERS:
             caps.extend(_PWM_CAP_THUMB if finger == "thumb" else _PWM_CAP_FINGER)
         return np.minimum(np.asarray(caps, dtype=np.float64), PWM_GLOBAL_MAX)

@@ -5,11 +5,13 @@ import logging
 import os
 import time
 
+import can
 import numpy as np
 import pytest
 
 from tasa_data.drivers.allegro import protocol as p
 from tasa_data.drivers.allegro.driver import (
+    INFO_KEYS,
     AllegroConfig,
     AllegroConfigError,
     AllegroConnectError,
@@ -17,6 +19,7 @@ from tasa_data.drivers.allegro.driver import (
     AllegroTargetError,
     AllegroWatchdogError,
     UnsupportedHardwareError,
+    describe_bus,
 )
 from tasa_data.drivers.allegro.fake import SimulatedAllegro
 from tasa_data.drivers.errors import DriverError
@@ -284,3 +287,64 @@ def test_bad_config_is_refused_before_the_bus(kw, match):
 def test_lowered_caps_and_per_joint_gains_are_used():
     hand = AllegroHand(AllegroConfig(interface="virtual", channel="unused", pwm_caps=100.0, kp=[500.0] * N))
     assert np.all(hand.pwm_caps == np.minimum(100.0, DEFAULT_PROFILE.pwm_caps_all))
+
+
+# ----- errors name the bus in use -----
+def test_errors_with_an_injected_bus_name_that_bus_not_the_config_default(channel):
+    # The config keeps its defaults (socketcan, can0): the messages must describe the bus actually used.
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        hand = AllegroHand(AllegroConfig(connect_timeout_s=0.2), bus=bus)
+        with pytest.raises(AllegroConnectError, match="no HAND_INFO reply") as info:
+            hand.connect()
+        message = str(info.value)
+        assert "VirtualBus" in message and channel in message and "injected" in message
+        assert "can0" not in message and "socketcan" not in message
+    finally:
+        bus.shutdown()
+
+
+def test_watchdog_error_with_an_injected_bus_names_that_bus(sim, channel):
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        with AllegroHand(AllegroConfig(watchdog_s=0.1, connect_timeout_s=5.0), bus=bus) as hand:
+            wait_for(lambda: hand.health()["cycles"] > 5, what="cycles")
+            sim.stop_streaming()
+            wait_for(lambda: hand.error() is not None, what="watchdog trip")
+            message = str(hand.error())
+        assert isinstance(hand.error(), AllegroWatchdogError)
+        assert f"Virtual bus channel {channel}" in message and "can0" not in message
+    finally:
+        bus.shutdown()
+
+
+def test_describe_bus_names_the_config_when_the_driver_opens_the_bus():
+    cfg = AllegroConfig(interface="pcan", channel="PCAN_USBBUS1", device_id=2)
+    assert describe_bus(cfg) == "pcan channel 'PCAN_USBBUS1' (device_id 2)"
+
+    class QuietBus(can.BusABC):  # a bus that never set channel_info
+        def __init__(self) -> None:
+            super().__init__(channel=None)
+
+        def send(self, msg, timeout=None):
+            pass
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    assert describe_bus(cfg, QuietBus()) == "injected QuietBus (device_id 2)"
+
+
+# ----- health() and info() have every key from the start -----
+def test_health_and_info_have_every_key_before_connect_and_while_running(sim, channel):
+    hand = AllegroHand(make_config(channel))
+    before, info_before = hand.health(), hand.info()
+    assert before["cycles"] == 0 and before["rate_hz"] == 0.0 and before["age_s"] is None
+    assert all(before[k] == 0 for k in ("malformed_frames", "unknown_frames", "error_frames", "other_frames"))
+    assert set(info_before) == set(INFO_KEYS) and all(v is None for v in info_before.values())
+    with hand:
+        wait_for(lambda: hand.health()["cycles"] > 3, what="cycles")
+        running, info_running = hand.health(), hand.info()
+    assert set(running) == set(before) and set(info_running) == set(info_before)
+    assert running["latency_us_p50"] is not None and info_running["hw_version"] == 4
+    assert set(hand.health()) == set(before)

@@ -200,7 +200,8 @@ def test_connect_runs_the_startup_sequence_and_disconnect_the_shutdown(link):
         assert summary(sim.received()[-2:]) == [SET_PERIOD_OFF, SYSTEM_OFF]
         assert sim.period_ms == 0
         assert shm_blocks(os.getpid()) <= shm_before  # none of this test's left
-        assert not hand.health()["connected"]
+        after = hand.health()
+        assert not after["connected"] and set(after) == set(AllegroHand(proc_config(link)).health())
         n = len(sim.received())
         hand.disconnect()  # idempotent
         assert len(sim.received()) == n
@@ -290,6 +291,16 @@ def test_health_reports_the_pd_process(rig_home):
     assert h["connected"] and h["cycles"] > 10 and h["error"] is None
     assert h["rate_hz"] > 0 and h["latency_us_p50"] is not None
     assert h["realtime"] is False  # realtime_priority 0: the normal scheduler
+
+
+def test_health_and_info_keys_match_the_in_process_driver_at_all_times(rig_home):
+    _, hand = rig_home
+    reference = AllegroHand(AllegroConfig(interface="virtual", channel="unused"))
+    idle = AllegroHandProcess(AllegroConfig(interface="socketcan"))  # never connected: no process
+    assert set(idle.health()) == set(reference.health()) == set(hand.health())
+    assert idle.health()["cycles"] == 0 and idle.health()["pd_isolation"] == "process"
+    assert set(idle.info()) == set(reference.info()) == set(hand.info())
+    assert idle.info()["hw_version"] is None and hand.info()["hw_version"] == 4
 
 
 def test_set_gains_is_validated_here_and_takes_effect_there(rig_home):

@@ -13,8 +13,8 @@ from dataset_factory import Spec, load_stock, make_dataset, markers
 from tasa_data.datasets import curate, sidecar
 from tasa_data.datasets.atomic import DatasetEditError
 from tasa_data.datasets.export import read_frames
+from tasa_data.datasets.sidecar import load_ground_truth
 from tasa_data.datasets.tasks import get_task
-from tasa_data.datasets.writer import load_ground_truth
 
 PENCIL = get_task("pencil")
 SPECS = [

@@ -12,7 +12,7 @@ from dataset_factory import Spec, load_stock, make_dataset, markers
 from tasa_data.datasets import merge, resample, sidecar
 from tasa_data.datasets.atomic import DatasetEditError
 from tasa_data.datasets.export import read_frames
-from tasa_data.datasets.writer import load_ground_truth
+from tasa_data.datasets.sidecar import load_ground_truth
 from tasa_data.hand import FOUR_FINGER_PROFILE
 
 CLIP = [{"size": "small", "position": p} for p in ("front", "middle", "back")]

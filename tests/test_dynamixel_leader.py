@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from tasa_data.drivers.dynamixel import protocol as dxp
 from tasa_data.drivers.dynamixel.driver import (
+    FAILURE_KINDS,
     DynamixelConfigError,
     DynamixelError,
     DynamixelLeader,
@@ -22,6 +23,7 @@ from tasa_data.drivers.dynamixel.driver import (
     LeaderSample,
 )
 from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
+from tasa_data.drivers.dynamixel.port import INJECTED_LATENCY_MS, SDK_LATENCY_TIMER_MS
 from tasa_data.drivers.errors import DriverConfigError, DriverError
 from tasa_data.hand import DEFAULT_PROFILE
 
@@ -193,7 +195,8 @@ def test_corrupt_replies_are_counted_and_the_sample_ages(make):
     chain.corrupt_rate = 1.0
     assert leader.read_once() is None and leader.read_once() is None
     h1 = leader.health()
-    assert h1["failures_by_kind"] == {"corrupt": 2} and h1["consecutive_failures"] == 2
+    assert h1["failures_by_kind"]["corrupt"] == 2 and sum(h1["failures_by_kind"].values()) == 2
+    assert h1["consecutive_failures"] == 2
     assert h1["failures_by_id"][IDS[0]] == 2
     time.sleep(0.02)
     assert leader.health()["age_s"] > h1["age_s"]
@@ -250,6 +253,76 @@ def test_unplug_is_detected_and_reported_without_a_crash(make):
     # Reconnecting to a pulled cable fails with a typed error too.
     with pytest.raises(DriverError):
         leader.connect()
+
+
+def _time_to_report_a_missing_servo(leader: DynamixelLeader, chain: FakeDynamixelChain) -> float:
+    with leader:
+        wait_for(leader.latest, what="a sample")
+        chain.missing_ids = {IDS[-1]}
+        t0 = time.monotonic()
+        err = wait_for(leader.error, what="the reader's error")
+        took = time.monotonic() - t0
+    assert isinstance(err, LeaderReadError) and err.failing_ids == (IDS[-1],)
+    return took
+
+
+# Transactions that wait out the SDK's packet timeout before a missing servo is reported: the sync reads
+# that fail in a row, then the two pings asking the missing servo whether it is still there.
+_TIMEOUTS_TO_REPORT = 10 + 2
+
+
+def test_injected_serial_gets_a_small_latency_allowance_so_a_missing_servo_shows_quickly(leaders):
+    chain = FakeDynamixelChain(IDS)
+    cfg = DynamixelLeaderConfig(port="fake-u2d2", baudrate=4_000_000, ids=IDS, read_hz=0, max_stale_s=60)
+    assert cfg.latency_timer_ms is None and cfg.max_consecutive_failures == 10
+    leader = DynamixelLeader(cfg, serial=chain.serial())
+    leaders.append(leader)
+    # No USB latency timer behind an injected object: not the FTDI default the SDK assumes.
+    assert leader.latency_timer_ms == INJECTED_LATENCY_MS < SDK_LATENCY_TIMER_MS
+    assert leader.health()["latency_timer_ms"] == INJECTED_LATENCY_MS
+    took = _time_to_report_a_missing_servo(leader, chain)
+    # With the SDK's 16 ms allowance each of those transactions waits at least 2 x 16 + 2 ms (about 0.4 s in
+    # all); the injected allowance must report well inside that, however loaded the machine.
+    assert took < _TIMEOUTS_TO_REPORT * (2 * SDK_LATENCY_TIMER_MS + 2) / 1e3, took
+
+
+def test_configured_latency_timer_is_honoured_for_an_injected_serial(leaders):
+    chain = FakeDynamixelChain(IDS)
+    cfg = DynamixelLeaderConfig(
+        port="fake-u2d2", baudrate=4_000_000, ids=IDS, read_hz=0, max_stale_s=60, latency_timer_ms=5.0
+    )
+    leader = DynamixelLeader(cfg, serial=chain.serial())
+    leaders.append(leader)
+    assert leader.latency_timer_ms == 5.0 and leader.latency_source == "config"
+    took = _time_to_report_a_missing_servo(leader, chain)
+    # Each timed-out transaction waits at least the configured 2 x 5 + 2 ms: a lower bound load cannot break.
+    assert took >= _TIMEOUTS_TO_REPORT * (2 * 5.0 + 2) / 1e3, took
+
+
+def test_serial_object_must_be_pyserial_like():
+    class HalfSerial:
+        def read(self, size=1):
+            return b""
+
+        def write(self, data):
+            return len(data)
+
+    with pytest.raises(DynamixelConfigError, match="lacks in_waiting, reset_input_buffer, close"):
+        DynamixelLeader(DynamixelLeaderConfig(port="fake-u2d2", ids=IDS), serial=HalfSerial())
+
+
+def test_health_has_every_key_and_failure_kind_from_the_start(make):
+    chain = FakeDynamixelChain(IDS)
+    leader = make(chain)
+    before = leader.health()
+    assert not before["connected"] and before["reads"] == 0 and before["age_s"] is None
+    assert before["failures_by_kind"] == dict.fromkeys(FAILURE_KINDS, 0)
+    assert before["failures_by_id"] == dict.fromkeys(IDS, 0)
+    leader.connect(start_reader=False)
+    leader.read_once()
+    after = leader.health()
+    assert set(after) == set(before) and set(after["failures_by_kind"]) == set(FAILURE_KINDS)
+    assert after["connected"] and after["reads"] == 1 and not any(after["failures_by_kind"].values())
 
 
 def test_stale_time_bounds_detection_at_slow_rates(make):

@@ -111,6 +111,6 @@ def test_sim_rollout_records_predicate_outcomes(tmp_path):
     recs = read_episodes(tmp_path / "sim")
     assert len(recs) == 2 and all(r.outcome in ("success", "failure") for r in recs)
     assert summary.trials == 2
-    from tasa_data.datasets.writer import load_ground_truth
+    from tasa_data.datasets.sidecar import load_ground_truth
 
     assert "contact" in load_ground_truth(tmp_path / "sim", recs[0].episode_index)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_eval_fixtures import write_dataset
 
-from tasa_data.datasets.writer import load_ground_truth
+from tasa_data.datasets.sidecar import load_ground_truth
 from tasa_data.evaluation.selftouch_eval import SelfTouchEvalError, evaluate_selftouch
 from tasa_data.hand import DEFAULT_PROFILE as P
 

@@ -11,12 +11,13 @@ import time
 import numpy as np
 import pytest
 
-from tasa_data.datasets import sidecar, writer
+from tasa_data.datasets import durable, sidecar, video
 from tasa_data.datasets.check import check_dataset
+from tasa_data.datasets.errors import DatasetWriterError
 from tasa_data.datasets.info import dataset_info, format_info
 from tasa_data.datasets.sidecar import CameraSpec, EpisodeRecord
 from tasa_data.datasets.tasks import get_task
-from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter, DatasetWriterError
+from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.recorders.camera import (
     CameraConfig,
@@ -27,7 +28,9 @@ from tasa_data.recorders.camera import (
 )
 from tasa_data.recorders.control import HeadlessControl
 from tasa_data.recorders.record_cli import main as record_main
-from tasa_data.recorders.rig import CameraDevice, Rig, RigConfig, RigError, simrig_class
+from tasa_data.recorders.rig import Rig
+from tasa_data.recorders.rig_config import CameraDevice, RigConfig
+from tasa_data.recorders.rig_context import RigError, simrig_class
 
 PENCIL = {"diameter": 1.4, "angle": 10}
 SMALL = CameraConfig(width=160, height=120)  # small frames keep the tests quick; the pattern survives h264
@@ -265,7 +268,7 @@ def test_a_kill_between_the_video_publish_and_the_commit_is_repaired(tmp_path, m
         for i in range(episode):
             w.write_episode(camera_frames(6, seed=i), EpisodeRecord(0, "pencil", dict(PENCIL)))
     w = DatasetWriter(root, "pencil", cameras=[SPEC]).open()
-    real_publish = writer._publish
+    real_publish = durable.publish
     published = []
 
     def publish(tmp, path):
@@ -274,13 +277,13 @@ def test_a_kill_between_the_video_publish_and_the_commit_is_repaired(tmp_path, m
         real_publish(tmp, path)
         published.append(path)
 
-    monkeypatch.setattr(writer, "_publish", publish)
+    monkeypatch.setattr(durable, "publish", publish)
     with pytest.raises(_Killed):
         w.write_episode(camera_frames(8, seed=5), EpisodeRecord(0, "pencil", dict(PENCIL)))
     monkeypatch.undo()
     w._release_lock()
     assert any(p.suffix == ".mp4" for p in published)  # the video was in place, its episode not committed
-    stray = root / "videos" / f"{writer.TMP_PREFIX}999-encode" / "tmpx"
+    stray = root / "videos" / f"{durable.STAGING_PREFIX}999-encode" / "tmpx"
     stray.mkdir(parents=True)  # an encoder folder of a session killed while encoding
     (stray / "partial.mp4").write_bytes(b"\0" * 10)
 
@@ -306,9 +309,7 @@ def test_check_finds_a_missing_or_short_video(tmp_path):
     assert check_dataset(root).ok
     videos = sorted((root / "videos" / KEY).rglob("*.mp4"))
     short = tmp_path / "short.mp4"
-    writer.encode_episode_video(
-        np.stack(camera_frames(3, seed=9)[KEY]), short.parent / KEY / "c" / short.name, 10, SPEC
-    )
+    video.encode_episode_video(np.stack(camera_frames(3, seed=9)[KEY]), short.parent / KEY / "c" / short.name, 10, SPEC)
     (short.parent / KEY / "c" / short.name).replace(videos[1])
     report = check_dataset(root)
     assert any("episode 1" in p and "3 frames" in p for p in report.problems), report.problems

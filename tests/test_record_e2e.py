@@ -10,12 +10,15 @@ import numpy as np
 import pytest
 
 from tasa_data.datasets import sidecar
+from tasa_data.datasets.sidecar import load_ground_truth
 from tasa_data.datasets.tasks import get_task
-from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter, load_ground_truth
+from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.recorders.control import HeadlessControl
 from tasa_data.recorders.record_cli import main as record_main
-from tasa_data.recorders.rig import Rig, RigConfig, StreamBounds, simrig_class
+from tasa_data.recorders.rig import Rig
+from tasa_data.recorders.rig_config import RigConfig, StreamBounds
+from tasa_data.recorders.rig_context import simrig_class
 from tasa_data.recorders.session import RecordingSession, SessionSettings
 
 pytestmark = pytest.mark.e2e

@@ -17,7 +17,9 @@ from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.recorders.board import shm_dir
 from tasa_data.recorders.control import HeadlessControl
-from tasa_data.recorders.rig import Rig, RigConfig, simrig_class
+from tasa_data.recorders.rig import Rig
+from tasa_data.recorders.rig_config import RigConfig
+from tasa_data.recorders.rig_context import simrig_class
 from tasa_data.recorders.session import TICK_ISOLATIONS, RecordingSession, SessionSettings
 from tasa_data.recorders.sync import Synchronizer
 from tasa_data.recorders.tick_process import ProcessSynchronizer

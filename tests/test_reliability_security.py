@@ -114,7 +114,8 @@ def _listening_addresses_of_this_process() -> list[str]:
 
 @pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="needs /proc")
 def test_a_running_fake_rig_listens_on_loopback_only():
-    from tasa_data.recorders.rig import Rig, RigConfig
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
 
     before = set(_listening_addresses_of_this_process())
     rig = Rig(RigConfig().with_backend("fake"))
@@ -130,10 +131,10 @@ def test_a_running_fake_rig_listens_on_loopback_only():
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 10**12))
 def test_episode_file_paths_stay_inside_the_root(tmp_path_factory, index):
-    from tasa_data.datasets import writer
+    from tasa_data.datasets import journal
 
     root = tmp_path_factory.getbasetemp() / "ds"
-    for p in (writer.ground_truth_path(root, index), writer._journal_path(root, index)):
+    for p in (sidecar.ground_truth_path(root, index), journal.journal_path(root, index)):
         assert is_within(root, p)
 
 
@@ -238,12 +239,12 @@ def test_xela_client_refuses_an_oversized_message_and_keeps_streaming():
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             h = stream.health()
-            if h["rejected"].get("too_large", 0) >= 1 and h["reconnects"] >= 1 and h["frames_received"] > 40:
+            if h["rejected"]["too_large"] >= 1 and h["frames_received"] > 40:
                 break
             time.sleep(0.05)
         h = stream.health()
-        assert h["rejected"].get("too_large", 0) >= 1, h
-        assert h["reconnects"] >= 1, h
+        assert h["rejected"]["too_large"] >= 1, h
+        assert h["reconnects"] == 0, h  # skipped unparsed (under 8 x max_message_bytes): the connection kept
         assert h["frames_received"] > 40, h  # frames keep coming after the refused message
         assert stream.error() is None
     finally:

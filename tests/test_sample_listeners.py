@@ -232,7 +232,8 @@ def test_listeners_run_in_the_order_added_and_remove_stops_one(driver):
 
 
 def test_a_raising_listener_is_counted_logged_once_and_never_stops_the_stream(driver, caplog):
-    caplog.set_level(logging.WARNING)
+    # On the package logger too: a CLI test run earlier in this process may have left it at --log-level=ERROR.
+    caplog.set_level(logging.WARNING, logger="tasa_data")
     bad, good = Raiser(), Recorder()
     driver.add(bad)
     driver.add(good)  # after the raiser: still called for every sample

@@ -6,8 +6,9 @@ import pytest
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 from tasa_data.sim.generate import generate_batch, generate_episode
 from tasa_data.sim.learnability import learnability
+from tasa_data.sim.policy_rollout import rollout
 from tasa_data.sim.presets import HARD_PRESET, get_preset
-from tasa_data.sim.world import World, rollout
+from tasa_data.sim.world import World
 
 P = DEFAULT_PROFILE
 
@@ -122,8 +123,7 @@ def test_rollout_runs_a_policy_in_the_world():
 def test_write_dataset_reloads_with_stock_lerobot(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from tasa_data.datasets.sidecar import read_episodes
-    from tasa_data.datasets.writer import load_ground_truth
+    from tasa_data.datasets.sidecar import load_ground_truth, read_episodes
     from tasa_data.sim.generate import write_dataset
 
     root = tmp_path / "sim_coin"

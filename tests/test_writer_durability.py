@@ -8,16 +8,11 @@ import threading
 import numpy as np
 import pytest
 
-from tasa_data.datasets import sidecar, writer
-from tasa_data.datasets.sidecar import EpisodeRecord
-from tasa_data.datasets.writer import (
-    AsyncEpisodeWriter,
-    DatasetBusyError,
-    DatasetWriter,
-    DatasetWriterError,
-    load_ground_truth,
-    repair,
-)
+from tasa_data.datasets import durable, sidecar
+from tasa_data.datasets.errors import DatasetBusyError, DatasetWriterError
+from tasa_data.datasets.repair import repair
+from tasa_data.datasets.sidecar import EpisodeRecord, load_ground_truth
+from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, timing_key
 
 PENCIL = {"diameter": 0.7, "angle": -20}
@@ -92,7 +87,7 @@ def test_episodes_load_with_stock_lerobot_after_every_save_and_resume(tmp_path):
     assert sidecar.read_dataset_info(root)["profile"] == DEFAULT_PROFILE.to_dict()
     assert load_ground_truth(root, 0)["contact"].shape == (40, DEFAULT_PROFILE.n_tips)
     assert load_ground_truth(root, 1) == {}
-    assert not list((root / writer.JOURNAL_DIR).glob("*.npz"))
+    assert not list((root / sidecar.JOURNAL_DIR).glob("*.npz"))
     assert not repair(root).changed
 
 
@@ -112,7 +107,7 @@ class _Killed(BaseException):
 def _kill_at(monkeypatch, step: int):
     """Make the step-th file publication (or the sidecar append, step 0) die before it happens."""
     calls = {"n": 0}
-    real_publish = writer._publish
+    real_publish = durable.publish
 
     def publish(tmp, path):
         calls["n"] += 1
@@ -120,13 +115,13 @@ def _kill_at(monkeypatch, step: int):
             raise _Killed(f"killed before publishing {path.name}")
         real_publish(tmp, path)
 
-    monkeypatch.setattr(writer, "_publish", publish)
+    monkeypatch.setattr(durable, "publish", publish)
     if step == 0:
 
         def append(root, record):
             raise _Killed("killed before the sidecar append")
 
-        monkeypatch.setattr(writer.sidecar, "append_episode", append)
+        monkeypatch.setattr(sidecar, "append_episode", append)
     return calls
 
 
@@ -165,7 +160,7 @@ def test_kill_at_any_point_loses_at_most_the_episode_in_progress(tmp_path, monke
         assert ds[24]["task"] == "a new task string"
     records = sidecar.read_episodes(root)
     assert [r.episode_index for r in records] == list(range(ds.num_episodes))
-    assert not list((root / writer.JOURNAL_DIR).glob("*.npz"))
+    assert not list((root / sidecar.JOURNAL_DIR).glob("*.npz"))
     assert json.loads((root / "meta" / "info.json").read_text())["total_frames"] == ds.num_frames
 
 
@@ -179,7 +174,7 @@ def test_repair_trims_a_torn_sidecar_line_and_quarantines_stray_files(tmp_path):
     stray.write_bytes(b"PAR1 half a file")
     report = repair(root)
     assert report.changed and report.sidecar_dropped and "data/chunk-000/file-001.parquet" in report.quarantined
-    assert (root / writer.QUARANTINE_DIR / "data" / "chunk-000" / "file-001.parquet").exists()
+    assert (root / sidecar.QUARANTINE_DIR / "data" / "chunk-000" / "file-001.parquet").exists()
     assert [r.episode_index for r in sidecar.read_episodes(root)] == [0]
     assert load(root).num_frames == 8
     assert not repair(root).changed

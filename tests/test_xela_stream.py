@@ -12,6 +12,8 @@ import pytest
 
 from tasa_data.drivers.errors import DriverError
 from tasa_data.drivers.xela.driver import (
+    CONNECTION_LIMIT_FACTOR,
+    REJECT_REASONS,
     XelaBaselineError,
     XelaConfig,
     XelaConfigError,
@@ -191,7 +193,7 @@ def test_counter_jump_counts_dropped_frames(server):
 def test_malformed_frame_is_rejected_counted_and_survived(server):
     with stream_for(server.url) as stream:
         server.inject("malformed")
-        wait_for(lambda: stream.health()["rejected"].get("not_json", 0) == 1, what="the rejection")
+        wait_for(lambda: stream.health()["rejected"]["not_json"] == 1, what="the rejection")
         frames_after(stream, 3)
         h = stream.health()
         assert h["rejected_total"] == 1 and h["dropped"] == 0  # rejected, not counted twice as a gap
@@ -203,7 +205,7 @@ def test_malformed_frame_is_rejected_counted_and_survived(server):
 def test_bad_frames_are_rejected_with_their_reason(server, fault, reason):
     with stream_for(server.url) as stream:
         server.inject(fault, 3)
-        wait_for(lambda: stream.health()["rejected"].get(reason, 0) == 3, what=f"{reason} rejections")
+        wait_for(lambda: stream.health()["rejected"][reason] == 3, what=f"{reason} rejections")
         frames_after(stream, 3)
         h = stream.health()
         assert h["dropped"] == 0 and h["rejected_total"] == 3
@@ -239,26 +241,71 @@ def test_server_restart_on_the_same_port_reconnects(source):
     stream = stream_for(srv.url)
     try:
         stream.connect()
+        frames_after(stream, 3)
         srv.stop()
-        wait_for(lambda: not stream.health()["connected"], what="the disconnect")
+        wait_for(lambda: not stream.connected and not stream.health()["connected"], what="the disconnect")
         wait_for(lambda: stream.health()["connect_failures"] >= 1, what="failed reconnect attempts")
         srv = FakeXelaServer(source=source, port=port).start()
         wait_for(lambda: stream.health()["reconnects"] >= 1, what="the reconnect")
         frames_after(stream, 3)
+        h = stream.health()
+        assert stream.connected and h["connected"]
+        # The new server counts from 1 again: one counter reset, and the frames missed while it was down are
+        # not in "dropped" (the counter cannot tell how many there were; the outage shows in age_s).
+        assert h["counter_resets"] == 1 and h["dropped"] == 0
     finally:
         stream.disconnect()
         srv.stop()
 
 
-def test_oversized_messages_are_refused(source):
+def test_an_oversized_message_is_skipped_and_the_connection_kept(server):
+    limit = 20_000
+    server.oversized_bytes = 3 * limit  # over max_message_bytes, under the connection limit
+    with stream_for(server.url, max_message_bytes=limit) as stream:
+        frames_after(stream, 3)
+        server.inject("oversized")
+        wait_for(lambda: stream.health()["rejected"]["too_large"] == 1, what="a too_large rejection")
+        frames_after(stream, 3)
+        h = stream.health()
+        assert h["reconnects"] == 0 and h["rejected_total"] == 1 and stream.connected
+        assert h["dropped"] == 0  # the skipped frame is counted once, as rejected, not again as a gap
+        assert stream.error() is None
+
+
+def test_a_message_over_the_connection_limit_drops_the_connection_then_reconnects(server):
+    limit = 20_000
+    server.oversized_bytes = 2 * CONNECTION_LIMIT_FACTOR * limit  # refused before it is read into memory
+    with stream_for(server.url, max_message_bytes=limit) as stream:
+        frames_after(stream, 3)
+        server.inject("oversized")
+        wait_for(lambda: stream.health()["rejected"]["too_large"] == 1, what="a too_large rejection")
+        wait_for(lambda: stream.health()["reconnects"] >= 1, what="the reconnect")
+        frames_after(stream, 3)
+        assert stream.error() is None and stream.connected
+
+
+def test_every_frame_oversized_gives_no_sample_and_no_error(source):
     with FakeXelaServer(layout="allegro368", source=source) as srv:
         stream = stream_for(srv.url, fingertip_map="allegro368", max_message_bytes=2000)
         stream.connect(wait=False)
         try:
-            wait_for(lambda: stream.health()["rejected"].get("too_large", 0) >= 1, what="a too_large rejection")
+            wait_for(lambda: stream.health()["rejected"]["too_large"] >= 1, what="a too_large rejection")
             assert stream.latest() is None and stream.error() is None
         finally:
             stream.disconnect()
+
+
+def test_health_has_every_key_and_rejection_reason_from_the_start(server):
+    stream = stream_for(server.url)
+    before = stream.health()
+    assert before["rejected"] == dict.fromkeys(REJECT_REASONS, 0) and before["rejected"]["not_json"] == 0
+    assert not before["connected"] and not stream.connected and before["age_s"] is None
+    with stream:
+        frames_after(stream, 3)
+        running = stream.health()
+        assert stream.connected
+    assert set(running) == set(before) and set(running["rejected"]) == set(REJECT_REASONS)
+    assert set(stream.health()) == set(before) and not stream.connected
 
 
 def test_rate_and_health_fields(server):

@@ -27,14 +27,17 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tasa_data.datasets import sidecar
 from tasa_data.hand import DEFAULT_PROFILE, PROFILES, HandProfile
+
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +90,7 @@ def repo_id_for(root: Path) -> str:
 # ----------------------------------------------------------------------------------------------- reading
 
 
-def open_dataset(root: str | Path):
+def open_dataset(root: str | Path) -> LeRobotDataset:
     """The dataset at `root` opened with stock `LeRobotDataset`; a clear error when it is not one."""
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
@@ -106,11 +109,12 @@ def read_info(root: str | Path) -> dict[str, Any]:
     """meta/info.json of a dataset (fps, features, counts), read without lerobot."""
     path = Path(root) / "meta" / "info.json"
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        info: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise DatasetEditError(f"{root} is not a LeRobot dataset (no meta/info.json): check the path") from None
     except json.JSONDecodeError as e:
         raise DatasetEditError(f"{path} is not valid JSON ({e}): try `tasa-dataset repair`") from None
+    return info
 
 
 def dataset_profile(root: str | Path) -> HandProfile:
@@ -128,9 +132,9 @@ def dataset_profile(root: str | Path) -> HandProfile:
 
 def dataset_task(root: str | Path, records: list[sidecar.EpisodeRecord] | None = None) -> str | None:
     """The catalogue task of a dataset (one dataset per task), from the sidecar; None when unknown."""
-    info = sidecar.read_dataset_info(root)
-    if isinstance(info.get("task"), str):
-        return info["task"]
+    task = sidecar.read_dataset_info(root).get("task")
+    if isinstance(task, str):
+        return task
     records = sidecar.read_episodes(root) if records is None else records
     names = {r.task for r in records}
     return names.pop() if len(names) == 1 else None
@@ -170,7 +174,7 @@ def check_no_pending_episodes(root: str | Path) -> None:
 
 
 @contextlib.contextmanager
-def writer_lock(root: Path):
+def writer_lock(root: Path) -> Iterator[None]:
     """Hold the recorder's lock on a dataset (no recorder may append while it is edited in place)."""
     path = root / WRITER_LOCK
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -183,10 +187,6 @@ def writer_lock(root: Path):
         yield
     finally:
         os.close(fd)
-
-
-def _ground_truth_file(root: Path, episode_index: int) -> Path:
-    return root / GROUND_TRUTH / f"episode_{episode_index:06d}.npz"
 
 
 def copy_sidecar_extras(src: Path, dst: Path, mapping: dict[int, int], keep_quarantine: bool = False) -> None:
@@ -213,9 +213,9 @@ def copy_sidecar_extras(src: Path, dst: Path, mapping: dict[int, int], keep_quar
     if keep_quarantine and (src / QUARANTINE).is_dir():
         shutil.copytree(src / QUARANTINE, dst / QUARANTINE)
     for old, new in mapping.items():
-        gt = _ground_truth_file(src, old)
+        gt = sidecar.ground_truth_path(src, old)
         if gt.is_file():
-            target = _ground_truth_file(dst, new)
+            target = sidecar.ground_truth_path(dst, new)
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(gt, target)
 
@@ -316,7 +316,7 @@ def _is_dataset(root: Path) -> bool:
 
 def _clean_sidecar_temp(root: Path) -> list[str]:
     """Temporary files of sidecar.atomic_write_text whose writer died (the name ends with its pid)."""
-    done = []
+    done: list[str] = []
     folder = root / sidecar.SIDECAR_DIR
     if not folder.is_dir():
         return done

@@ -2,9 +2,9 @@
 
 `check_dataset(root)` loads the dataset with stock `LeRobotDataset(repo_id, root=...)`, then checks the
 features against the hand profile's contract, the fps, one sidecar record per episode with the right
-length, a catalogue condition and the catalogue's split, monotonic tick times, each camera's video (the
-mp4 exists, holds one frame per episode frame on the fps grid, and decodes), and that no crash journal
-is waiting. Each problem is one line naming what to check.
+length and a catalogue condition (a split other than the catalogue's is a warning: the recorded split is
+the truth), monotonic tick times, each camera's video (the mp4 exists, holds one frame per episode frame on
+the fps grid, and decodes), and that no crash journal is waiting. Each problem is one line naming what to check.
 """
 
 from __future__ import annotations
@@ -12,13 +12,17 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, HandProfile, timing_key
+
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 
 @dataclass
@@ -44,7 +48,7 @@ class CheckReport:
         }
 
 
-def _episode_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
+def _episode_columns(root: Path, columns: list[str]) -> dict[str, NDArray[Any]]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -62,9 +66,8 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
     if not (root / "meta" / "info.json").exists():
         report.problems.append(f"{root}: no meta/info.json: not a LeRobot dataset (check the path)")
         return report
-    from tasa_data.datasets.writer import JOURNAL_DIR
-
-    pending = sorted((root / JOURNAL_DIR).glob("episode_*.npz")) if (root / JOURNAL_DIR).is_dir() else []
+    journal_dir = root / sidecar.JOURNAL_DIR
+    pending = sorted(journal_dir.glob("episode_*.npz")) if journal_dir.is_dir() else []
     if pending:
         report.problems.append(
             f"{len(pending)} journaled episode(s) not yet in the dataset (a recorder was killed): "
@@ -123,13 +126,20 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
         report.problems.append(f"sidecar: {e}; try `tasa-dataset repair --root {root}`")
         records = []
     by_index = {r.episode_index: r for r in records}
-    missing = sorted(set(ep_lengths) - set(by_index))
+    unrecorded = sorted(set(ep_lengths) - set(by_index))
     extra = sorted(set(by_index) - set(ep_lengths))
-    if missing:
-        report.problems.append(f"episodes {missing[:10]} have no sidecar record")
+    if unrecorded and not sidecar.episodes_path(root).exists():
+        report.problems.append(
+            f"no sidecar (meta/tasa/episodes.jsonl; stock lerobot edits remove meta/tasa): "
+            f"run `tasa-dataset adopt --root {root}` (add --from_sidecar=<the original dataset> if you have it)"
+        )
+    elif unrecorded:
+        report.problems.append(f"episodes {unrecorded[:10]} have no sidecar record")
     if extra:
         report.problems.append(f"sidecar records for episodes {extra[:10]} that the dataset does not have")
     task_name = dinfo.get("task")
+    off_catalogue: list[int] = []  # conditioned tasks: a split other than the catalogue's (relabelled)
+    adopted: list[int] = []  # records rebuilt by `adopt` with labels it could not recover
     for idx, rec in sorted(by_index.items()):
         if idx not in ep_lengths:
             continue
@@ -138,15 +148,31 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
             report.problems.append(f"{where}: sidecar length {rec.length}, dataset {ep_lengths[idx]} frames")
         if task_name is not None and rec.task != task_name:
             report.problems.append(f"{where}: task {rec.task!r} in a dataset of {task_name!r}")
+        # The recorded split is the truth (relabel and every edit keep it); the catalogue's split of the
+        # condition is only compared. Self-touch splits by recording order, which edits renumber: no comparison.
         try:
             task = get_task(rec.task)
-            expected = task.split(rec.condition, idx)
-            if rec.split != expected:
-                report.problems.append(f"{where}: split {rec.split!r}, the catalogue says {expected!r}")
+            if task.axes and rec.split != task.split(rec.condition, idx):
+                off_catalogue.append(idx)
+            else:
+                task.validate(rec.condition)
         except UnknownConditionError as e:
             report.problems.append(f"{where}: {e}")
+        if (rec.extra.get("adopted") or {}).get("unrecovered"):
+            adopted.append(idx)
         if rec.baseline is not None and len(rec.baseline) != profile.n_tactile:
             report.problems.append(f"{where}: baseline has {len(rec.baseline)} values, expected {profile.n_tactile}")
+
+    if off_catalogue:
+        report.warnings.append(
+            f"episodes {_some(off_catalogue)} have a split other than the catalogue's for their condition "
+            "(kept as recorded, e.g. after `relabel --set_split`)"
+        )
+    if adopted:
+        report.warnings.append(
+            f"episodes {_some(adopted)} were adopted without all their labels (see extra.adopted.unrecovered in "
+            "meta/tasa/episodes.jsonl): relabel them with `tasa-dataset relabel`"
+        )
 
     tick_key = timing_key("tick")
     if tick_key in features:
@@ -163,6 +189,12 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
                 if np.any(cols[k] <= 0):
                     report.warnings.append(f"{k}: some frames have no sample time")
     return report
+
+
+def _some(indices: list[int], limit: int = 10) -> str:
+    """Episode indices for a one-line message: the first `limit`, then how many more."""
+    shown = ", ".join(map(str, indices[:limit]))
+    return f"[{shown}]" if len(indices) <= limit else f"[{shown}, ... {len(indices) - limit} more]"
 
 
 def _missing_videos(root: Path) -> list[str]:
@@ -202,11 +234,21 @@ def _video_frame_times(path: Path) -> list[float]:
 
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
-        times = [float(p.pts * stream.time_base) for p in container.demux(stream) if p.pts is not None]
+        time_base = stream.time_base
+        if time_base is None:
+            raise ValueError("its video stream has no time base")
+        times = [float(p.pts * time_base) for p in container.demux(stream) if p.pts is not None]
     return sorted(times)
 
 
-def _check_videos(root: Path, ds: Any, features: dict, ep_rows: dict, dinfo: dict, report: CheckReport) -> None:
+def _check_videos(
+    root: Path,
+    ds: LeRobotDataset,
+    features: dict[str, dict[str, Any]],
+    ep_rows: dict[int, dict[str, Any]],
+    dinfo: dict[str, Any],
+    report: CheckReport,
+) -> None:
     """Each video feature: lerobot's shape and names, and per episode an mp4 with one frame per episode frame."""
     video_keys = [k for k, ft in features.items() if ft.get("dtype") == "video"]
     try:

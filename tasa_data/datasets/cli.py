@@ -87,7 +87,8 @@ def run_check(cfg: CheckConfig) -> int:
 
 
 def run_repair(cfg: RepairConfig) -> int:
-    from tasa_data.datasets.writer import DatasetWriterError, repair
+    from tasa_data.datasets.errors import DatasetWriterError
+    from tasa_data.datasets.repair import repair
 
     try:
         report = repair(_root(cfg.root))

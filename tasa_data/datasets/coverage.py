@@ -106,7 +106,11 @@ class Coverage:
         return "\n".join(lines)
 
 
-def _key(cond: dict[str, Any], split: str) -> tuple:
+# A condition (its axes and values, sorted) and a split: one row of the coverage table.
+_RowKey = tuple[tuple[tuple[str, str], ...], str]
+
+
+def _key(cond: dict[str, Any], split: str) -> _RowKey:
     return (tuple(sorted((k, str(v)) for k, v in cond.items())), split)
 
 
@@ -118,7 +122,7 @@ def coverage(
 ) -> Coverage:
     """Per-condition, per-split counts of `records` against the catalogue (see the module docstring)."""
     cat = task if isinstance(task, Task) else get_task(task)
-    rows: dict[tuple, ConditionCount] = {}
+    rows: dict[_RowKey, ConditionCount] = {}
     if not cat.axes:
         paper = [cat.split(None, i) for i in range(PAPER_SELF_TOUCH_EPISODES)]
         for split in SPLITS:

@@ -18,9 +18,10 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.atomic import (
@@ -32,6 +33,9 @@ from tasa_data.datasets.atomic import (
     read_info,
 )
 from tasa_data.hand import HandProfile
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +54,7 @@ def contract_features(info: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _column(table, key: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+def _column(table: pa.Table, key: str, shape: tuple[int, ...], dtype: str) -> NDArray[Any]:
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -62,7 +66,7 @@ def _column(table, key: str, shape: tuple[int, ...], dtype: str) -> np.ndarray:
     ):
         values = pc.list_flatten(values)
         depth += 1
-    arr = values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    arr: NDArray[Any] = values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
     if depth == 0 and shape == (1,):
         return arr.reshape(len(col), 1)
     return arr.reshape((len(col), *shape))
@@ -74,8 +78,8 @@ class EpisodeFrames:
 
     episode_index: int
     task: str
-    arrays: dict[str, np.ndarray]
-    ground_truth: dict[str, np.ndarray] = field(default_factory=dict)  # simulated rig only
+    arrays: dict[str, NDArray[Any]]
+    ground_truth: dict[str, NDArray[Any]] = field(default_factory=dict)  # simulated rig only
 
     @property
     def length(self) -> int:
@@ -199,7 +203,7 @@ class ExportSummary:
     arrays: dict[str, tuple[int, ...]]
 
 
-def _bounds(arr: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _bounds(arr: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float32]:
     valid = arr[mask]  # (frames, D)
     flat = valid.reshape(len(valid), -1)
     return np.stack([flat.min(axis=0), flat.max(axis=0)]).astype(np.float32)
@@ -207,11 +211,11 @@ def _bounds(arr: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def episode_arrays(
     episodes: list[EpisodeFrames], features: dict[str, dict[str, Any]]
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
+) -> tuple[dict[str, NDArray[Any]], NDArray[np.int64]]:
     """[N, T, *shape] arrays padded by repeating each episode's last frame, and the [N] lengths."""
     lengths = np.asarray([e.length for e in episodes], dtype=np.int64)
     steps = int(lengths.max()) if len(lengths) else 0
-    out = {}
+    out: dict[str, NDArray[Any]] = {}
     for key, spec in features.items():
         arr = np.empty((len(episodes), steps, *spec["shape"]), dtype=spec["dtype"])
         for i, e in enumerate(episodes):
@@ -240,11 +244,11 @@ def export_npz(root: str | Path, output: str | Path, split: str | None = None, d
     episodes = read_frames(root, chosen) if not dry_run else []
     by_index = {r.episode_index: r for r in records}
     if dry_run:
-        lengths = [int(by_index[i].length) if by_index else 0 for i in chosen]
-        return ExportSummary(output, len(chosen), max(lengths, default=0), sum(lengths), {})
+        planned = [int(by_index[i].length) if by_index else 0 for i in chosen]
+        return ExportSummary(output, len(chosen), max(planned, default=0), sum(planned), {})
     arrays, lengths = episode_arrays(episodes, features)
     mask = np.arange(arrays[next(iter(arrays))].shape[1])[None, :] < lengths[:, None]
-    payload: dict[str, np.ndarray] = dict(arrays)
+    payload: dict[str, NDArray[Any]] = dict(arrays)
     for key, spec in features.items():
         if spec["dtype"].startswith("float"):
             payload[f"{key}.bounds"] = _bounds(arrays[key], mask)
@@ -276,7 +280,7 @@ def export_npz(root: str | Path, output: str | Path, split: str | None = None, d
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(f".{output.name}.tmp")
     with open(tmp, "wb") as f:
-        np.savez(f, **payload)
+        np.savez(f, allow_pickle=False, **payload)
     tmp.replace(output)
     return ExportSummary(
         output,
@@ -287,7 +291,7 @@ def export_npz(root: str | Path, output: str | Path, split: str | None = None, d
     )
 
 
-def load_npz(path: str | Path) -> dict[str, np.ndarray]:
+def load_npz(path: str | Path) -> dict[str, NDArray[Any]]:
     """An exported .npz, read without pickle."""
     path = Path(path)
     try:
@@ -300,7 +304,7 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
     return data
 
 
-def npz_episodes(data: dict[str, np.ndarray]) -> Iterator[tuple[EpisodeFrames, sidecar.EpisodeRecord]]:
+def npz_episodes(data: dict[str, NDArray[Any]]) -> Iterator[tuple[EpisodeFrames, sidecar.EpisodeRecord]]:
     """The episodes of an exported .npz, unpadded, with their sidecar records."""
     meta = json.loads(str(data["meta"]))
     records = sidecar.parse_episodes(str(data["sidecar"]), source="npz sidecar")
@@ -314,7 +318,7 @@ def npz_episodes(data: dict[str, np.ndarray]) -> Iterator[tuple[EpisodeFrames, s
         yield frames, record
 
 
-def npz_features(data: dict[str, np.ndarray]) -> tuple[int, dict[str, dict[str, Any]], HandProfile, dict[str, Any]]:
+def npz_features(data: dict[str, NDArray[Any]]) -> tuple[int, dict[str, dict[str, Any]], HandProfile, dict[str, Any]]:
     """fps, features, hand profile and dataset.json contents stored in an exported .npz."""
     meta = json.loads(str(data["meta"]))
     features = {k: {**v, "shape": tuple(v["shape"])} for k, v in meta["features"].items()}

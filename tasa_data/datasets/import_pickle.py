@@ -25,13 +25,14 @@ import logging
 import os
 import pickle
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.atomic import DatasetEditError, Verification, create_dataset
@@ -91,12 +92,12 @@ def _load_step(path: Path) -> dict[str, Any]:
     return obj
 
 
-def natural_key(text: str) -> tuple:
+def natural_key(text: str) -> tuple[int | str, ...]:
     """Sort key that orders embedded numbers by value (step_2 before step_10)."""
     return tuple(int(p) if p.isdigit() else p for p in _NUMBER.split(text))
 
 
-def _step_key(path: Path) -> tuple:
+def _step_key(path: Path) -> tuple[int, tuple[int | str, ...]]:
     numbers = _NUMBER.findall(path.stem)
     return (int(numbers[-1]) if numbers else -1, natural_key(path.name))
 
@@ -141,7 +142,7 @@ def _condition(cat: Task, ep: EpisodeSource, default: dict[str, Any]) -> dict[st
         ) from None
 
 
-def _vector(step: dict[str, Any], key: str, size: int, path: Path) -> np.ndarray:
+def _vector(step: dict[str, Any], key: str, size: int, path: Path) -> NDArray[np.float64]:
     if key not in step:
         raise DatasetEditError(f"{path}: no {key!r} (keys: {', '.join(sorted(map(str, step)))})")
     arr = np.asarray(step[key], dtype=np.float64).reshape(-1)
@@ -152,7 +153,7 @@ def _vector(step: dict[str, Any], key: str, size: int, path: Path) -> np.ndarray
 
 def convert_episode(
     ep: EpisodeSource, profile: HandProfile, fps: int, baseline_frames: int
-) -> tuple[dict[str, np.ndarray], list[float] | None, int]:
+) -> tuple[dict[str, NDArray[Any]], list[float] | None, int]:
     """Arrays of the dataset contract for one episode folder, the raw baseline, and how many frames made it."""
     steps = [(_load_step(p), p) for p in ep.files]
     joints = np.stack([_vector(s, JOINT_KEY, len(profile.all_joint_names), p) for s, p in steps])
@@ -221,7 +222,7 @@ def import_pickles(
     log.warning(message)
     report(message)
 
-    def converted():
+    def converted() -> Iterator[tuple[EpisodeFrames, sidecar.EpisodeRecord]]:
         for i, (ep, cond) in enumerate(zip(episodes, conditions)):
             arrays, baseline, n = convert_episode(ep, profile, fps, baseline_frames)
             mtime = min(p.stat().st_mtime for p in ep.files)

@@ -7,10 +7,39 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from tasa_data.datasets import sidecar
+
+
+@dataclass
+class _SyncTotals:
+    """Synchronization figures summed over the episodes (the worst p99 lateness)."""
+
+    ticks: int = 0
+    late_ticks: int = 0
+    missed_ticks: int = 0
+    stale: defaultdict[str, int] = field(default_factory=lambda: defaultdict(int))
+    lateness_ms_p99_max: float = 0.0
+
+    def add(self, s: dict[str, Any]) -> None:
+        self.ticks += int(s.get("ticks", 0))
+        self.late_ticks += int(s.get("late_ticks", 0))
+        self.missed_ticks += int(s.get("missed_ticks", 0))
+        for k, v in (s.get("stale") or {}).items():
+            self.stale[k] += int(v)
+        self.lateness_ms_p99_max = max(self.lateness_ms_p99_max, float(s.get("lateness_ms_p99", 0.0)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "late_ticks": self.late_ticks,
+            "missed_ticks": self.missed_ticks,
+            "stale": dict(self.stale),
+            "lateness_ms_p99_max": self.lateness_ms_p99_max,
+        }
 
 
 def dataset_info(root: str | Path) -> dict[str, Any]:
@@ -23,10 +52,10 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
     fps = float(info.get("fps") or 0) or 1.0
     records = sidecar.read_episodes(root)
     dinfo = sidecar.read_dataset_info(root)
-    groups: dict[tuple, dict[str, Any]] = defaultdict(
+    groups: dict[tuple[str, str, str], dict[str, Any]] = defaultdict(
         lambda: {"episodes": 0, "frames": 0, "outcomes": defaultdict(int)}
     )
-    sync = {"ticks": 0, "late_ticks": 0, "missed_ticks": 0, "stale": defaultdict(int), "lateness_ms_p99_max": 0.0}
+    sync = _SyncTotals()
     rigs: dict[str, int] = defaultdict(int)
     faulted = 0
     for r in records:
@@ -37,13 +66,7 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         g["outcomes"][r.outcome] += 1
         rigs[r.rig] += 1
         faulted += "fault" in r.extra
-        s = r.sync or {}
-        sync["ticks"] += int(s.get("ticks", 0))
-        sync["late_ticks"] += int(s.get("late_ticks", 0))
-        sync["missed_ticks"] += int(s.get("missed_ticks", 0))
-        for k, v in (s.get("stale") or {}).items():
-            sync["stale"][k] += int(v)
-        sync["lateness_ms_p99_max"] = max(sync["lateness_ms_p99_max"], float(s.get("lateness_ms_p99", 0.0)))
+        sync.add(r.sync or {})
     cameras = []
     for key, ft in (info.get("features") or {}).items():
         if isinstance(ft, dict) and ft.get("dtype") == "video":
@@ -81,7 +104,7 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
             }
             for (task, label, split), g in sorted(groups.items())
         ],
-        "sync": {**sync, "stale": dict(sync["stale"])},
+        "sync": sync.to_dict(),
         "coverage": coverage_text(root),
     }
 

@@ -11,12 +11,17 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.tasks import SPLITS
 from tasa_data.hand import HandProfile
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 STATE_KEY = "observation.state"
 TACTILE_KEY = "observation.tactile"
@@ -38,16 +43,16 @@ class EpisodeArrays:
     timing: each `timing.*_ns` column present, int64 (N,).
     """
 
-    state: np.ndarray
-    tactile: np.ndarray
-    action: np.ndarray
-    episode_index: np.ndarray
-    starts: np.ndarray
-    lengths: np.ndarray
+    state: NDArray[np.float32]
+    tactile: NDArray[np.float32]
+    action: NDArray[np.float32]
+    episode_index: NDArray[np.int64]
+    starts: NDArray[np.int64]
+    lengths: NDArray[np.int64]
     records: list[sidecar.EpisodeRecord | None]
-    timing: dict[str, np.ndarray] = field(default_factory=dict)
+    timing: dict[str, NDArray[np.int64]] = field(default_factory=dict)
     root: Path | None = None
-    info: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_frames(self) -> int:
@@ -70,7 +75,7 @@ class EpisodeArrays:
         start = int(self.starts[k])
         return slice(start, start + int(self.lengths[k]))
 
-    def episode_of_frame(self) -> np.ndarray:
+    def episode_of_frame(self) -> NDArray[np.int_]:
         """(N,) position of each frame's episode in this selection (0 .. E-1)."""
         return np.repeat(np.arange(self.num_episodes), self.lengths)
 
@@ -103,7 +108,7 @@ class EpisodeArrays:
         )
 
 
-def _fixed_list_to_array(column, name: str, path: Path) -> np.ndarray:
+def _fixed_list_to_array(column: pa.Array | pa.ChunkedArray, name: str, path: Path) -> NDArray[Any]:
     """A parquet list column of equal-length float rows as a (rows, dim) float32 array, without Python loops."""
     import pyarrow as pa
 
@@ -123,8 +128,9 @@ def _fixed_list_to_array(column, name: str, path: Path) -> np.ndarray:
         values = col.flatten()
     else:
         # A one-value feature may be stored as a plain scalar column.
-        return col.to_numpy(zero_copy_only=False).reshape(n, 1)
-    arr = values.to_numpy(zero_copy_only=False)
+        scalars: NDArray[Any] = col.to_numpy(zero_copy_only=False)
+        return scalars.reshape(n, 1)
+    arr: NDArray[Any] = values.to_numpy(zero_copy_only=False)
     return arr.reshape(n, dim)
 
 
@@ -192,14 +198,14 @@ def load_episodes(
     ep_kept = table.column("episode_index").to_numpy().astype(np.int64)[rows]
     uniq, starts, lengths = np.unique(ep_kept, return_index=True, return_counts=True)
 
-    def column(name: str) -> np.ndarray:
+    def column(name: str) -> NDArray[np.float32]:
         arr = _fixed_list_to_array(table.column(name), name, root)
         return np.ascontiguousarray(arr[rows], dtype=np.float32)
 
     state, tactile, action = column(STATE_KEY), column(TACTILE_KEY), column(ACTION_KEY)
     if not (state.shape[0] == tactile.shape[0] == action.shape[0]):
         raise DatasetLoadError(f"{root}: state, tactile and action have different frame counts")
-    timing = {}
+    timing: dict[str, NDArray[np.int64]] = {}
     for name in table.column_names:
         if name.startswith(TIMING_PREFIX):
             timing[name] = _fixed_list_to_array(table.column(name), name, root).reshape(-1)[rows].astype(np.int64)

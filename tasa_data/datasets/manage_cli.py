@@ -13,13 +13,16 @@ import functools
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tasa_data.cli import CliError, run_subcommands
 
+if TYPE_CHECKING:
+    from tasa_data.datasets.curate import EpisodeQuery
+
 log = logging.getLogger(__name__)
 
-DICT_FIELDS = ("condition", "set_condition")
+DICT_FIELDS: tuple[str, ...] = ("condition", "set_condition")
 
 
 @dataclass
@@ -35,7 +38,7 @@ class _Query:
     until: str | None = None  # recorded before this ISO date/time
     episodes: list[int] | None = None  # explicit episode indices, e.g. --episodes=[0,3,7]
 
-    def query(self):
+    def query(self) -> EpisodeQuery:
         from tasa_data.datasets.curate import EpisodeQuery
 
         return EpisodeQuery(

@@ -132,7 +132,8 @@ def merge(
             roots=[s.root for s in sources],
             aggr_root=staging,
         )
-        records, offset = [], 0
+        records: list[sidecar.EpisodeRecord] = []
+        offset = 0
         for s in sources:
             records.extend(dataclasses.replace(r, episode_index=r.episode_index + offset) for r in s.records)
             copy_sidecar_extras(s.root, staging, {i: i + offset for i in range(s.episodes)})

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.atomic import (
@@ -48,13 +50,13 @@ TOLERANCE_OF_SOURCE_PERIOD = 0.25
 class Picked:
     """Which source frame each output tick holds, and how old the held frame is at the tick."""
 
-    ticks_ns: np.ndarray  # (K,) output tick times
-    source_rows: np.ndarray  # (K,) source frame per output tick
+    ticks_ns: NDArray[np.int64]  # (K,) output tick times
+    source_rows: NDArray[np.intp]  # (K,) source frame per output tick
     repeats: int  # output ticks that hold the same source frame as the tick before (a gap in the source)
     max_hold_ms: float  # largest t_k - source tick
 
 
-def pick_frames(tick_ns: np.ndarray, fps: int, tolerance_ns: int | None = None) -> Picked:
+def pick_frames(tick_ns: NDArray[np.integer[Any]], fps: int, tolerance_ns: int | None = None) -> Picked:
     """Zero-order hold: for each output tick, the latest source frame at or before it (see module docstring)."""
     tick_ns = np.asarray(tick_ns, dtype=np.int64).reshape(-1)
     if len(tick_ns) == 0:
@@ -133,7 +135,7 @@ def resample(
     if dry_run:
         return expect
 
-    def episodes():
+    def episodes() -> Iterator[tuple[EpisodeFrames, sidecar.EpisodeRecord]]:
         for (out, picked), e in zip(plans, source):
             old = by_index.get(e.episode_index)
             if old is None:
@@ -161,9 +163,7 @@ def resample(
     return expect
 
 
-def _resampled_ground_truth(root: Path, source: EpisodeFrames, picked: Picked) -> dict[str, np.ndarray]:
+def _resampled_ground_truth(root: Path, source: EpisodeFrames, picked: Picked) -> dict[str, NDArray[Any]]:
     """The simulated rig's per-frame ground truth picked at the same rows as the frames (other arrays as is)."""
-    from tasa_data.datasets.writer import load_ground_truth
-
-    gt = load_ground_truth(root, source.episode_index)
+    gt = sidecar.load_ground_truth(root, source.episode_index)
     return {k: v[picked.source_rows] if v.ndim and len(v) == source.length else v for k, v in gt.items()}

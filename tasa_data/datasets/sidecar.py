@@ -1,8 +1,8 @@
 """The per-episode sidecar of a toolkit dataset: condition, split, outcome, rig, sync figures, baseline.
 
 It lives in the dataset's meta/ folder (`meta/tasa/episodes.jsonl`, one JSON object per episode, plus
-`meta/tasa/dataset.json` for the hand profile, the cameras and the format version). Stock lerobot tools
-leave it alone.
+`meta/tasa/dataset.json` for the hand profile, the cameras and the format version, and
+`meta/tasa/ground_truth/` for the simulated rig's ground truth). Stock lerobot tools leave it alone.
 Appends are fsynced; whole rewrites go through a temporary file and an atomic rename, so a reader never
 sees a half-written sidecar.
 """
@@ -14,9 +14,15 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from tasa_data.datasets.tasks import OUTCOMES, SPLITS
+
+if TYPE_CHECKING:
+    from lerobot.configs.video import RGBEncoderConfig
 
 SIDECAR_DIR = Path("meta") / "tasa"
 EPISODES_FILE = SIDECAR_DIR / "episodes.jsonl"
@@ -69,7 +75,7 @@ class CameraSpec:
         """The int64 column with the monotonic ns time of the camera frame used for each tick."""
         return f"timing.{self.stream}_ns"
 
-    def features(self) -> dict[str, dict]:
+    def features(self) -> dict[str, dict[str, Any]]:
         """The LeRobot features this camera adds: the video and the frame-time column."""
         return {
             self.feature_key: {
@@ -80,7 +86,7 @@ class CameraSpec:
             self.timing_key: {"dtype": "int64", "shape": (1,), "names": None},
         }
 
-    def encoder_config(self):
+    def encoder_config(self) -> RGBEncoderConfig:
         """lerobot's encoder settings for this camera (imports lerobot: call off the real-time threads)."""
         from lerobot.configs.video import RGBEncoderConfig
 
@@ -286,6 +292,20 @@ def read_dataset_info(root: str | Path) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise SidecarError(f"{path}: must hold a JSON object")
     return obj
+
+
+def ground_truth_path(root: str | Path, episode_index: int) -> Path:
+    """Where an episode's ground truth arrays (simulated rig only) are kept."""
+    return Path(root) / GROUND_TRUTH_DIR / f"episode_{episode_index:06d}.npz"
+
+
+def load_ground_truth(root: str | Path, episode_index: int) -> dict[str, NDArray[Any]]:
+    """An episode's ground truth arrays ({} when it has none); never unpickles."""
+    path = ground_truth_path(root, episode_index)
+    if not path.exists():
+        return {}
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
 
 
 def write_dataset_info(root: str | Path, info: dict[str, Any]) -> None:

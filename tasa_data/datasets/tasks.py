@@ -173,6 +173,20 @@ TASKS: dict[str, Task] = {
 }
 
 
+def task_of_string(task_string: str) -> tuple[Task, Condition] | None:
+    """The catalogue task and condition whose task string is `task_string` (None when no task writes it).
+
+    Every condition of every task has its own string (the string names the condition), so a dataset's frames
+    alone say which task and condition each episode was recorded under (`tasa-dataset adopt` relies on it).
+    """
+    wanted = task_string.strip()
+    for task in TASKS.values():
+        for condition in task.conditions():
+            if task.task_string(condition) == wanted:
+                return task, condition
+    return None
+
+
 def get_task(name: str) -> Task:
     """A task of the catalogue by name; the error lists the known tasks."""
     try:

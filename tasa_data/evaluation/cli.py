@@ -12,7 +12,7 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tasa_data.cli import CliError, run_subcommands
+from tasa_data.cli import CliError, Subcommand, run_subcommands
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +167,7 @@ def _table(cfg: TableConfig) -> int:
     return 0
 
 
-COMMANDS = {
+COMMANDS: dict[str, Subcommand] = {
     "selftouch": (SelftouchEvalConfig, _selftouch, "self-touch prediction: r on contact segments, error, figure"),
     "pca": (PcaConfig, _pca, "PCA of initial-step features, case A (RT) vs case B (RT + Self)"),
     "table": (TableConfig, _table, "success tables per condition, Wilson intervals, Fisher test"),

@@ -154,6 +154,8 @@ def rrd_step(
         root=str(dataset_root), episode=episode, save=str(out_rrd), policy=PolicyRef(path=str(selftouch_ckpt or ""))
     )
     path = log_dataset_episode(cfg)
+    if path is None:  # log_dataset_episode returns the file whenever cfg.save names one
+        raise RuntimeError(f"the Rerun recording was not written to {out_rrd}")
     _step(progress, "Rerun recording", t0)
     return DemoArtifacts({"Rerun recording": Path(path)})
 

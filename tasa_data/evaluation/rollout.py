@@ -1,7 +1,7 @@
 """Policy rollouts: every condition of a task, n trials each, each trial saved as a labelled evaluation episode.
 
 Two trial runners share one loop (`run_rollouts`):
-- `SimTrialRunner`: the simulated world (tasa_data.sim.world.rollout); the outcome is the simulator's
+- `SimTrialRunner`: the simulated world (tasa_data.sim.policy_rollout.rollout); the outcome is the simulator's
   geometric success predicate; seeds depend only on (condition, trial), so two policies meet the same
   trials;
 - `RigTrialRunner`: a connected `Rig` (real devices) driven at the dataset rate; after each trial the hand
@@ -82,7 +82,8 @@ class SimTrialRunner:
         self.fps = float(fps)
 
     def run_trial(self, controller: Controller, condition: dict, trial: int, seed: int) -> TrialResult:
-        from tasa_data.sim.world import World, rollout
+        from tasa_data.sim.policy_rollout import rollout
+        from tasa_data.sim.world import World
 
         try:
             world = World(1, self.profile, self.preset, seeds=[seed], task=self.task.name, conditions=[condition])
@@ -241,8 +242,7 @@ def run_rollouts(
             for trial in range(trials):
                 s = trial_seed(seed, ci, trial)
                 result = runner.run_trial(controller, cond, trial, s)
-                frames = dict(result.frames)
-                frames["task"] = spec.task_string(cond)
+                frames: dict[str, Any] = {**result.frames, "task": spec.task_string(cond)}
                 outcome = "success" if result.success else "failure"
                 record = EpisodeRecord(
                     episode_index=writer.num_episodes,

@@ -15,7 +15,7 @@ import logging
 from dataclasses import dataclass, field
 
 from tasa_data.cli import CliError, run_main
-from tasa_data.recorders.rig import RigConfig
+from tasa_data.recorders.rig_config import RigConfig
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +124,8 @@ def _main(cfg: RolloutConfig) -> int:
 
 def _run_real(cfg, profile, steps, conditions, roll, runner_cls):
     """Connect the real rig for the whole run; `roll(runner)` does the trials."""
-    from tasa_data.recorders.rig import Rig, RigError
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_context import RigError
 
     try:
         with Rig(cfg.devices, profile=profile, task=cfg.task, condition=conditions[0], seed=cfg.seed) as rig:

@@ -55,7 +55,7 @@ def evaluate_selftouch(
 ) -> tuple[dict, list[SelfTouchEpisode]]:
     """Metrics of `predictor` on the `split` episodes of the dataset at `root`, and the evaluated episodes."""
     from tasa_data.datasets.loading import load_episodes
-    from tasa_data.datasets.writer import load_ground_truth
+    from tasa_data.datasets.sidecar import load_ground_truth
 
     if contact not in CONTACT_SOURCES:
         raise SelfTouchEvalError(f"contact source {contact!r}: choose one of {', '.join(CONTACT_SOURCES)}")

@@ -4,6 +4,7 @@ Rows are the task's second condition axis and columns its first, as in the paper
 diameter columns; coin: slot rows, coin columns; clip: position rows, size columns). A row or column
 header is marked "(t)" when all its cells are test conditions; a test cell not covered by a marked
 header is marked "*". Totals carry a Wilson interval; two policies get a Fisher exact test.
+`SuccessTable` renders itself as Markdown (`to_markdown`), a PNG figure (`to_png`) and JSON (`summary`).
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.patches import Rectangle
 
 from tasa_data.datasets.tasks import Task
+from tasa_data.evaluation.figures import new_figure, save_figure
 from tasa_data.evaluation.stats import fisher_exact, rate
 
 CondKey = tuple  # condition values in the task's axis order
@@ -183,10 +186,33 @@ class SuccessTable:
 
     # ----- PNG -----
     def to_png(self, path: str | Path) -> Path:
-        """One panel per policy: cells coloured by success rate with k/n, test cells hatched."""
-        from tasa_data.evaluation.plots import plot_success_table
-
-        return plot_success_table(self, path)
+        """One heatmap panel per policy: cells coloured by success rate with k/n, test cells hatched."""
+        names = list(self.policies)
+        rows = self._row_values()
+        cols = self.col_axis.values
+        fig = new_figure(1.0 + 0.9 * len(cols) * len(names) + 0.8 * len(names), 1.4 + 0.45 * len(rows))
+        axes = fig.subplots(1, len(names), squeeze=False)[0]
+        image = None
+        for ax, name in zip(axes, names):
+            rates, text, test = self.grid(name)
+            image = ax.imshow(np.ma.masked_invalid(rates), cmap="Greens", vmin=0, vmax=1, aspect="auto")
+            for i in range(len(rows)):
+                for j in range(len(cols)):
+                    if test[i, j]:
+                        ax.add_patch(
+                            Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="//", edgecolor="#999999", lw=0)
+                        )
+                    ax.text(j, i, text[i][j], ha="center", va="center", fontsize=8)
+            ax.set_xticks(range(len(cols)), [self.col_label(c) for c in cols], fontsize=8)
+            ax.set_yticks(range(len(rows)), [self.row_label(r) for r in rows], fontsize=8)
+            ax.set_xlabel(self.col_axis.name)
+            if self.row_axis is not None:
+                ax.set_ylabel(self.row_axis.name)
+            ax.set_title(f"{name}\n{self.total_text(name)}", fontsize=9)
+        if image is not None:
+            fig.colorbar(image, ax=list(axes), shrink=0.8, label="success rate")
+        fig.suptitle(f"{self.task.name}: success per condition (hatched: test split)", fontsize=10)
+        return save_figure(fig, path)
 
     def grid(self, policy: str) -> tuple[np.ndarray, list[list[str]], np.ndarray]:
         """(rates (rows, cols) with nan for missing, text per cell, test mask) for plotting."""

@@ -87,9 +87,10 @@ class TasaSelftouchConfig(HandFields, PreTrainedConfig):
     encoder_dims: list[int] = field(default_factory=lambda: [64, 128])
     decoder_dims: list[int] = field(default_factory=lambda: [64])
     dropout: float = 0.2
-    # Which recorded command is paired with q_t: "prev" = action[t-1] (the last command sent before q_t
-    # was measured: the target the PD loop was tracking when the taxels were read), "same" = action[t].
-    # The first frame of an episode pairs with its own command under "prev" (lerobot pads by repetition).
+    # Which recorded command is paired with q_t: "prev" = action[t-1] (the target in force at the previous
+    # tick), "same" = action[t] (the target the PD loop was tracking when q_t and T_t were read; see
+    # docs/training.md, "Command pairing"). The first frame of an episode pairs with its own command under
+    # "prev" (lerobot pads by repetition).
     pairing: str = "prev"
     # The auxiliary output (n_joints): "state" reconstructs q_t, "command" the paired command, "none" = no loss.
     aux_target: str = "state"

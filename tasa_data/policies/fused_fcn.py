@@ -80,7 +80,8 @@ class FusedFCNTrainer:
         self, flat: Tensor, m: Tensor, v: Tensor, t: Tensor, x: Tensor, y: Tensor, masks: list[Tensor]
     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         params = self._views(flat)
-        acts, pres, used_masks = [x], [], []
+        acts, pres = [x], []
+        used_masks: list[Tensor | None] = []  # per layer: its dropout mask, None without dropout
         h = x
         k_mask = 0
         for k, (w, b) in enumerate(params):
@@ -102,8 +103,9 @@ class FusedFCNTrainer:
         g_out = diff * (self.colw * (2.0 / batch))
         grads: list[Tensor] = []
         for k in range(len(params) - 1, -1, -1):
-            if used_masks[k] is not None:
-                g_out = g_out * used_masks[k]
+            used = used_masks[k]
+            if used is not None:
+                g_out = g_out * used
             z, cdf = pres[k]
             # d/dz [z * Phi(z)] = Phi(z) + z * phi(z)
             g_z = g_out * (cdf + z * torch.exp(-0.5 * z * z) * _INV_SQRT_2PI)

@@ -146,10 +146,14 @@ class TasaMotionPolicy(PreTrainedPolicy):
         h = q.new_zeros(B, self.config.hidden_dim)
         c = q.new_zeros(B, self.config.hidden_dim)
         outs = []
-        q_pred = t_pred = c_pred = s_next = None
+        q_pred: Tensor | None = None
+        t_pred: Tensor | None = None
+        c_pred: Tensor | None = None
+        s_next: Tensor | None = None
         for t in range(L):
             q_in, t_in = q[:, t], tactile[:, t]
             if t > 0 and mix < 1.0:
+                assert q_pred is not None and t_pred is not None  # predicted at t - 1
                 q_in = mix * q_in + (1 - mix) * q_pred
                 t_in = mix * t_in + (1 - mix) * t_pred
             s_in = None
@@ -164,7 +168,7 @@ class TasaMotionPolicy(PreTrainedPolicy):
             prev_c_pred = c_pred
             t_pred, q_pred, c_pred = self.split(y)
             if closed_selftouch:
-                # The command in force when q_{t+1} is measured: action[t] (prev) or the new command (same).
+                # The command paired with q_{t+1}: action[t] (prev) or the new command, in force at t+1 (same).
                 in_force = command[:, t + 1]
                 if prev_c_pred is not None and mix < 1.0:
                     in_force = mix * in_force + (1 - mix) * prev_c_pred

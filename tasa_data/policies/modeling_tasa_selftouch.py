@@ -7,6 +7,8 @@ so `predict_physical` maps radians to tactile counts without a processor.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
@@ -130,5 +132,5 @@ class TasaSelftouchPolicy(PreTrainedPolicy):
     def reset(self) -> None:
         """Stateless: nothing to clear between episodes."""
 
-    def get_optim_params(self) -> dict:
+    def get_optim_params(self) -> Iterator[nn.Parameter]:
         return self.fcn.parameters()

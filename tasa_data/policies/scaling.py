@@ -28,6 +28,10 @@ def _as_tensor(value: Any, dim: int, what: str) -> Tensor:
 class MinMaxScaler(nn.Module):
     """x <-> 2 (x - min) / (max - min) - 1, per dimension; a constant dimension maps to -1 as in lerobot."""
 
+    # Buffers (registered in __init__, saved with the model), declared so they type as tensors.
+    min: Tensor
+    max: Tensor
+
     def __init__(self, dim: int, stats: Mapping[str, Any] | None = None, name: str = "feature") -> None:
         super().__init__()
         self.dim = dim

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tasa_data.cli import CliError, run_subcommands
+from tasa_data.cli import CliError, Subcommand, run_subcommands
 
 
 @dataclass
@@ -230,7 +230,7 @@ def run_motion(cfg: MotionArgs) -> int:
     return 0
 
 
-COMMANDS = {
+COMMANDS: dict[str, Subcommand] = {
     "selftouch": (SelftouchArgs, run_selftouch, "phase 1: the self-touch FCN on a self-touch dataset"),
     "motion": (MotionArgs, run_motion, "phase 2: the motion LSTM (rt_self / rt_only / rt_ext) on a task dataset"),
 }

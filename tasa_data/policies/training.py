@@ -13,7 +13,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -21,6 +21,9 @@ import torch
 from tasa_data.datasets.loading import EpisodeArrays, load_episodes
 from tasa_data.policies import checkpoints
 from tasa_data.policies.scaling import minmax_stats
+
+if TYPE_CHECKING:
+    from lerobot.policies.pretrained import PreTrainedPolicy
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +127,12 @@ def start_run(opts: RunOptions) -> tuple[torch.device, Path | None, EpisodeArray
 
 
 def build_or_resume(
-    policy_cls: type, config: Any, train: EpisodeArrays, resume_from: Path | None, seed: int, device: torch.device
+    policy_cls: type[PreTrainedPolicy],
+    config: Any,
+    train: EpisodeArrays,
+    resume_from: Path | None,
+    seed: int,
+    device: torch.device,
 ) -> tuple[Any, Any, dict]:
     """A new policy scaled from the train split, or the one saved in `resume_from`; on `device`."""
     if resume_from is not None:
@@ -264,7 +272,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         mean_pred = float((((Yv - Y.mean(0)) ** 2) * trainer.colw).sum(1).mean())
 
     def validate(epoch: int, record: dict[str, Any]) -> None:
-        if Xv is None:
+        if Xv is None or Yv is None:
             return
         val_loss, per_col = trainer.evaluate(Xv, Yv)
         record.update(
@@ -412,8 +420,8 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
     data = sequence_tensors(train, stats, device)
     vdata = sequence_tensors(val, stats, device) if val is not None else None
     params = policy.get_optim_params()
-    fused = {"fused": True} if device.type in ("cpu", "cuda") else {}
-    optim = torch.optim.Adam(params, lr=opts.lr, **fused)
+    # Adam's fused kernel where torch has one (None: torch's default elsewhere).
+    optim = torch.optim.Adam(params, lr=opts.lr, fused=True if device.type in ("cpu", "cuda") else None)
     gen = torch.Generator(device="cpu")
     gen.manual_seed(opts.seed)
     torch.manual_seed(opts.seed)

@@ -90,10 +90,14 @@ class SampleBoard:
         for s in self.slots:
             o = offsets[s.name]
             self._count[s.name] = np.ndarray((1,), dtype=np.int64, buffer=self._mm, offset=o)
-            bufs = [o + _SEQ + b * _aligned(_BUF_HEAD + s.nbytes) for b in (0, 1)]
-            self._heads[s.name] = tuple(np.ndarray((2,), dtype=np.int64, buffer=self._mm, offset=b) for b in bufs)
-            self._values[s.name] = tuple(
-                np.ndarray(s.shape, dtype=s.dtype, buffer=self._mm, offset=b + _BUF_HEAD) for b in bufs
+            b0, b1 = (o + _SEQ + b * _aligned(_BUF_HEAD + s.nbytes) for b in (0, 1))
+            self._heads[s.name] = (
+                np.ndarray((2,), dtype=np.int64, buffer=self._mm, offset=b0),
+                np.ndarray((2,), dtype=np.int64, buffer=self._mm, offset=b1),
+            )
+            self._values[s.name] = (
+                np.ndarray(s.shape, dtype=s.dtype, buffer=self._mm, offset=b0 + _BUF_HEAD),
+                np.ndarray(s.shape, dtype=s.dtype, buffer=self._mm, offset=b1 + _BUF_HEAD),
             )
         self._locks = {s.name: threading.Lock() for s in self.slots}
         self.published = dict.fromkeys(names, 0)

@@ -15,7 +15,7 @@ import select
 import sys
 import threading
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 START, STOP, DISCARD, QUIT = "start", "stop", "discard", "quit"
 KEYS = {
@@ -111,7 +111,7 @@ class KeyboardControl:
         self.printer = printer or (lambda m: print(m, file=sys.stderr, flush=True))
         self._keys: queue.Queue[str] = queue.Queue()
         self._stop = threading.Event()
-        self._saved_attrs = None
+        self._saved_attrs: list[Any] | None = None  # the terminal settings to restore
         self._thread: threading.Thread | None = None
 
     def start(self) -> KeyboardControl:

@@ -22,7 +22,9 @@ from typing import Any
 from tasa_data.cli import CliError, run_main
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import get_profile
-from tasa_data.recorders.rig import RIG_KINDS, Rig, RigConfig, RigError, StreamBounds
+from tasa_data.recorders.rig import Rig
+from tasa_data.recorders.rig_config import RIG_KINDS, RigConfig, StreamBounds
+from tasa_data.recorders.rig_context import RigError
 
 log = logging.getLogger(__name__)
 # A day at 100 Hz: longer episodes are a typo, and the episode buffer is preallocated from this count.
@@ -121,7 +123,8 @@ def _plan(cfg: RecordConfig):
 
 
 def record(cfg: RecordConfig) -> int:
-    from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter, DatasetWriterError
+    from tasa_data.datasets.errors import DatasetWriterError
+    from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl, KeyboardControl
     from tasa_data.recorders.session import RecordingSession, SessionSettings
 

@@ -1,332 +1,58 @@
-"""The rig: the leader, the Allegro hand, the XELA sensors and an optional camera, each built by a named backend.
+"""The rig: the connected devices of one session, each built by its named backend, and the streams they give.
 
-A small registry maps (device, backend name) to a constructor, as python-can maps interface names to bus
-classes: `real` builds the driver from its config (ports, channel, URL), `fake` starts the driver's
-wire-level fake on loopback and connects the real driver to it, `sim` takes the driver configs from the
-simulated world (`tasa_data.sim.SimRig`). The camera (absent unless the rig config names one) is lerobot's
-OpenCV camera for `real` and a deterministic fake for `fake` and `sim`. Code above this module only sees
-the drivers' interfaces. Other backends can be added with `register_backend`.
+`Rig(config)` builds the leader, the Allegro hand, the XELA sensors and the optional camera through the
+backend registry (`backends.py`; the built-in `real`, `fake` and `sim` backends are in
+`builtin_backends.py`), connects them, publishes their samples into a `SampleBoard` for the tick process,
+and hands the recorder its `streams()`. Code above this module only sees the drivers' interfaces. The rig
+config itself (`RigConfig`, `StreamBounds`) is in `rig_config.py`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import itertools
 import logging
-import math
-import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from tasa_data.datasets.sidecar import CameraSpec
-from tasa_data.drivers.allegro.driver import AllegroConfig
-from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
-from tasa_data.drivers.xela.driver import XelaConfig
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.recorders.backends import backends, build_device, register_backend
 from tasa_data.recorders.board import SampleBoard, SlotSpec
-from tasa_data.recorders.camera import CameraConfig
+from tasa_data.recorders.rig_config import (
+    DEVICES,
+    RIG_KINDS,
+    AllegroDevice,
+    CameraDevice,
+    LeaderDevice,
+    RigConfig,
+    StreamBounds,
+    XelaDevice,
+)
+from tasa_data.recorders.rig_context import RigContext, RigError, simrig_class
 from tasa_data.recorders.sync import StreamSource
 
+# The names this module held before the rig config and the backends got modules of their own, kept
+# importable from here for code written against them.
+__all__ = [
+    "DEVICES",
+    "RIG_KINDS",
+    "AllegroDevice",
+    "CameraDevice",
+    "LeaderDevice",
+    "Rig",
+    "RigConfig",
+    "RigError",
+    "StreamBounds",
+    "XelaDevice",
+    "backends",
+    "register_backend",
+    "simrig_class",
+]
+
 log = logging.getLogger(__name__)
-
-DEVICES = ("leader", "allegro", "xela", "camera")
-RIG_KINDS = ("real", "sim", "fake")
-
-
-class RigError(RuntimeError):
-    """The rig could not be built or started; the message names the device and what to check."""
-
-
-@dataclass
-class LeaderDevice:
-    """The Dynamixel leader: which backend builds it and the driver config (port, ids, calibration)."""
-
-    backend: str = "real"
-    config: DynamixelLeaderConfig = field(default_factory=DynamixelLeaderConfig)
-
-
-@dataclass
-class AllegroDevice:
-    """The Allegro hand: which backend builds it and the driver config (CAN interface and channel)."""
-
-    backend: str = "real"
-    config: AllegroConfig = field(default_factory=AllegroConfig)
-
-
-@dataclass
-class XelaDevice:
-    """The XELA sensors: which backend builds them and the driver config (server URL, fingertip map)."""
-
-    backend: str = "real"
-    config: XelaConfig = field(default_factory=XelaConfig)
-
-
-@dataclass
-class CameraDevice:
-    """A webcam filming the trials: which backend builds it (real: lerobot's OpenCV camera; fake/sim: a
-    synthetic pattern) and its config (index or path, size, rate, video codec)."""
-
-    backend: str = "real"
-    config: CameraConfig = field(default_factory=CameraConfig)
-
-
-@dataclass
-class RigConfig:
-    """One backend and driver config per device (the `devices:` section of a rig YAML/JSON file)."""
-
-    leader: LeaderDevice = field(default_factory=LeaderDevice)
-    allegro: AllegroDevice = field(default_factory=AllegroDevice)
-    xela: XelaDevice = field(default_factory=XelaDevice)
-    # Optional webcam recorded as the video feature observation.images.<name>; None: no camera.
-    camera: CameraDevice | None = None
-    # Simulated world preset (backend `sim` only).
-    sim_preset: str = "default"
-
-    def with_backend(self, backend: str) -> RigConfig:
-        """The same config with every device on one backend (`--rig sim` / `--rig fake`)."""
-        self.leader.backend = self.allegro.backend = self.xela.backend = backend
-        if self.camera is not None:
-            self.camera.backend = backend
-        return self
-
-    def camera_specs(self) -> list[CameraSpec]:
-        """The cameras the dataset records (name, frame size, encoder), [] without a camera."""
-        return [] if self.camera is None else [self.camera.config.spec()]
-
-
-@dataclass
-class RigContext:
-    """What the backends share while building one rig: the profile, the task, resources to clean up."""
-
-    profile: HandProfile
-    task: str
-    condition: dict[str, Any]
-    seed: int
-    preset: str
-    sim: Any = None  # the SimRig, when a device uses the sim backend
-    fakes: dict[str, Any] = field(default_factory=dict)
-    cleanup: list[Callable[[], None]] = field(default_factory=list)
-
-    def get_sim(self) -> Any:
-        if self.sim is None:
-            SimRig = simrig_class()
-            if SimRig is None:
-                raise RigError(
-                    "the sim backend needs tasa_data.sim.rig.SimRig, which is not importable: use --rig fake"
-                )
-            sim = SimRig(
-                task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile
-            )
-            sim.start()
-            self.sim = sim
-            self.cleanup.append(sim.stop)
-        return self.sim
-
-
-def simrig_class() -> Any:
-    """The simulated world's `SimRig` class, or None when the simulator is not installed."""
-    for module in ("tasa_data.sim", "tasa_data.sim.rig"):
-        try:
-            mod = __import__(module, fromlist=["SimRig"])
-        except ImportError:
-            continue
-        if hasattr(mod, "SimRig"):
-            return mod.SimRig
-    return None
-
-
-Factory = Callable[[RigContext, Any], Any]
-_BACKENDS: dict[str, dict[str, Factory]] = {d: {} for d in DEVICES}
-
-
-def register_backend(device: str, name: str, factory: Factory) -> None:
-    """Make `name` a backend of `device`; factory(context, driver_config) returns an unconnected driver."""
-    if device not in _BACKENDS:
-        raise ValueError(f"unknown device {device!r}; devices: {', '.join(DEVICES)}")
-    _BACKENDS[device][name] = factory
-
-
-def backends(device: str) -> tuple[str, ...]:
-    return tuple(_BACKENDS[device])
-
-
-# ----- real -----
-def _leader_real(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
-
-    if not cfg.calibration_path:
-        raise RigError(
-            "the leader has no calibration: set devices.leader.config.calibration_path to the JSON from tasa-calibrate"
-        )
-    return DynamixelLeader(cfg, profile=ctx.profile)
-
-
-def _allegro_real(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro.process import make_allegro_hand
-
-    return make_allegro_hand(cfg, profile=ctx.profile)  # the PD loop in its own process (pd_isolation)
-
-
-def _xela_real(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.xela.driver import XelaStream
-
-    return XelaStream(cfg, profile=ctx.profile)
-
-
-# ----- fake: the wire-level fakes on loopback, with a scripted operator on the leader -----
-_channel_ids = itertools.count()
-FAKE_ALLEGRO_WATCHDOG_S = 1.0
-
-
-def fake_leader_calibration(profile: HandProfile, ids: tuple[int, ...]):
-    """An identity leader calibration (leader angle = follower angle), for fake rigs."""
-    from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
-
-    n = profile.n_joints
-    return LeaderCalibration(
-        id="fake-identity",
-        signs=(1.0,) * n,
-        offsets=(0.0,) * n,
-        scales=(1.0,) * n,
-        servo_ids=tuple(ids),
-        joint_names=tuple(profile.joint_names),
-    )
-
-
-def scripted_operator(profile: HandProfile, seed: int = 0, amplitude: float = 0.25) -> Callable[[float], np.ndarray]:
-    """Follower joint angles over time for a fake operator: slow sinusoids around the middle of each range."""
-    rng = np.random.default_rng(seed)
-    lo, hi = profile.joint_limits[:, 0], profile.joint_limits[:, 1]
-    centre = (lo + hi) / 2
-    freq = rng.uniform(0.1, 0.4, size=profile.n_joints)
-    phase = rng.uniform(0, 2 * math.pi, size=profile.n_joints)
-    amp = np.minimum(amplitude, (hi - lo) / 2 * 0.8)
-
-    def q(t: float) -> np.ndarray:
-        return centre + amp * np.sin(2 * math.pi * freq * t + phase)
-
-    return q
-
-
-def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
-    from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
-
-    ids = cfg.resolved_ids(ctx.profile)
-    chain = FakeDynamixelChain(ids, seed=ctx.seed)
-    cal = fake_leader_calibration(ctx.profile, ids)
-    motion = scripted_operator(ctx.profile, ctx.seed)
-    chain.set_position_source(lambda t: [int(c) for c in cal.follower_to_counts(motion(t))])
-    ctx.fakes["leader"] = chain
-    leader = DynamixelLeader(cfg, serial=chain.serial(), profile=ctx.profile)
-    leader.set_calibration(cal)
-    return leader
-
-
-def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
-    import tempfile
-
-    from tasa_data.drivers.allegro.can_link import INTERFACE, CanLinkBus
-    from tasa_data.drivers.allegro.fake import SimulatedAllegro
-    from tasa_data.drivers.allegro.process import make_allegro_hand
-
-    channel = f"tasa-fake-{os.getpid()}-{next(_channel_ids)}"
-    # The simulated hand listens on a CAN link (a socket), so the driver's PD loop runs in its own process as
-    # with a real adapter.
-    link_dir = tempfile.mkdtemp(prefix="tasa-fake-can-")
-    hand_socket = os.path.join(link_dir, "hand.sock")
-    link = CanLinkBus(hand_socket)
-    fake = SimulatedAllegro(channel, handedness=ctx.profile.handedness, profile=ctx.profile, bus=link)
-    fake.start()
-    ctx.fakes["allegro"] = fake
-    ctx.cleanup.append(lambda: os.rmdir(link_dir) if os.path.isdir(link_dir) else None)
-    ctx.cleanup.append(link.shutdown)
-    ctx.cleanup.append(fake.stop)
-    cfg.interface, cfg.channel, cfg.bus_kwargs = INTERFACE, channel, {"peer": hand_socket}
-    # The fake's 333 Hz stream is a Python thread: on a loaded machine it can pause for tens of ms, which the
-    # real hand never does. A wider watchdog keeps fake rigs usable there; the real default stays 15 ms.
-    cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
-    return make_allegro_hand(cfg, profile=ctx.profile)
-
-
-def _xela_fake(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.xela.driver import XelaStream
-    from tasa_data.drivers.xela.fake import FakeXelaServer
-
-    server = FakeXelaServer(layout="per_tip", rate_hz=100.0, profile=ctx.profile, seed=ctx.seed)
-    server.start()
-    ctx.fakes["xela"] = server
-    ctx.cleanup.append(server.stop)
-    cfg.url, cfg.fingertip_map = server.url, "per_tip"
-    return XelaStream(cfg, profile=ctx.profile)
-
-
-# ----- sim: the simulated world hands out the driver configs and seams -----
-def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
-    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
-
-    sim = ctx.get_sim()
-    leader = DynamixelLeader(sim.leader_config(), serial=sim.leader_serial(), profile=ctx.profile)
-    cal = getattr(sim, "leader_calibration", None)
-    if leader.calibration is None and cal is not None:
-        leader.set_calibration(cal() if callable(cal) else cal)
-    return leader
-
-
-def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
-    from tasa_data.drivers.allegro.process import make_allegro_hand
-
-    cfg = ctx.get_sim().allegro_config()
-    cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)  # the simulated hand is a Python thread too
-    return make_allegro_hand(cfg, profile=ctx.profile)
-
-
-def _xela_sim(ctx: RigContext, cfg: XelaConfig):
-    from tasa_data.drivers.xela.driver import XelaStream
-
-    return XelaStream(ctx.get_sim().xela_config(), profile=ctx.profile)
-
-
-# ----- camera: lerobot's OpenCV camera, or the deterministic fake for both fake and sim rigs -----
-def _camera_real(ctx: RigContext, cfg: CameraConfig):
-    from tasa_data.recorders.camera import OpenCVCameraAdapter
-
-    return OpenCVCameraAdapter(cfg)
-
-
-def _camera_fake(ctx: RigContext, cfg: CameraConfig):
-    from tasa_data.recorders.camera import FakeCamera
-
-    camera = FakeCamera(cfg)
-    ctx.fakes["camera"] = camera
-    return camera
-
-
-for _dev, _real, _fake, _sim in (
-    ("leader", _leader_real, _leader_fake, _leader_sim),
-    ("allegro", _allegro_real, _allegro_fake, _allegro_sim),
-    ("xela", _xela_real, _xela_fake, _xela_sim),
-    ("camera", _camera_real, _camera_fake, _camera_fake),
-):
-    register_backend(_dev, "real", _real)
-    register_backend(_dev, "fake", _fake)
-    register_backend(_dev, "sim", _sim)
-
-
-@dataclass
-class StreamBounds:
-    """How old each stream's latest sample may be at a tick (s) before it counts as stale."""
-
-    follower: float = 0.05
-    action: float = 0.05
-    tactile: float = 0.1
-    leader: float = 0.1
-    # The camera's latest frame (rig config with a camera only); a 30 fps camera renews it every 33 ms.
-    camera: float = 0.1
 
 
 class Rig:
@@ -376,10 +102,7 @@ class Rig:
         return self.ctx.fakes
 
     def _build(self, device: str, spec: Any) -> Any:
-        table = _BACKENDS[device]
-        if spec.backend not in table:
-            raise RigError(f"{device} backend {spec.backend!r} is unknown; choose one of {', '.join(table)}")
-        return table[spec.backend](self.ctx, spec.config)
+        return build_device(device, self.ctx, spec)
 
     def camera_specs(self) -> list[CameraSpec]:
         """The cameras this rig records (for the episode buffer and the dataset writer)."""

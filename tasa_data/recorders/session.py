@@ -23,7 +23,8 @@ from tasa_data.datasets.tasks import Task
 from tasa_data.datasets.writer import AsyncEpisodeWriter
 from tasa_data.recorders.control import DISCARD, QUIT, STOP, EpisodeControl
 from tasa_data.recorders.episode import EpisodeBuffer
-from tasa_data.recorders.rig import Rig, StreamBounds
+from tasa_data.recorders.rig import Rig
+from tasa_data.recorders.rig_config import StreamBounds
 from tasa_data.recorders.sync import Synchronizer, Tick
 from tasa_data.recorders.teleop import TeleopLoop
 from tasa_data.recorders.tick_process import ProcessSynchronizer, tick_sources
@@ -271,18 +272,19 @@ class RecordingSession:
         """The episode's clock: in the tick process when the streams allow it (see `tick_isolation`)."""
         s = self.settings
         streams = self.rig.streams(s.bounds)
-        kwargs = dict(
+        shared = tick_sources(streams) is not None
+        if s.tick_isolation == "process" and not shared:
+            raise ValueError(_NO_SHARED_STREAMS)
+        clock = ProcessSynchronizer if s.tick_isolation != "thread" and shared else Synchronizer
+        return clock(
+            streams,
+            s.fps,
+            on_tick,
             late_after_s=s.late_after_s,
             fault_after_s=s.fault_after_s,
             realtime_priority=s.realtime_priority,
             spin_s=s.tick_spin_s,
         )
-        shared = tick_sources(streams) is not None
-        if s.tick_isolation == "process" and not shared:
-            raise ValueError(_NO_SHARED_STREAMS)
-        if s.tick_isolation != "thread" and shared:
-            return ProcessSynchronizer(streams, s.fps, on_tick, **kwargs)
-        return Synchronizer(streams, s.fps, on_tick, **kwargs)
 
     def _submit(self, buf: EpisodeBuffer, baseline: np.ndarray, stats: dict, attempt: int, outcome: str, fault=None):
         extra: dict[str, Any] = {"attempt": attempt, "seed": self.settings.seed + attempt}

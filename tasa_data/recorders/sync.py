@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -95,7 +95,7 @@ class SyncStats:
     late_ticks: int = 0
     missed_ticks: int = 0
     stale: dict[str, int] = field(default_factory=dict)
-    lateness_ns: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    lateness_ns: np.ndarray = field(init=False, repr=False)  # per tick, sized in __post_init__
     ages_ns: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
@@ -134,7 +134,7 @@ class SyncStats:
         return out
 
 
-def fault_after_ns(streams: list[Stream], fault_after_s: float | Mapping[str, float]) -> dict[str, int]:
+def fault_after_ns(streams: Sequence[Stream], fault_after_s: float | Mapping[str, float]) -> dict[str, int]:
     """Per stream, how long (ns) it may stay stale before the run stops: one value, or one per name (0.5 s default)."""
     if isinstance(fault_after_s, Mapping):
         return {s.name: int(float(fault_after_s.get(s.name, 0.5)) * NS) for s in streams}
@@ -158,7 +158,7 @@ class Synchronizer:
 
     def __init__(
         self,
-        streams: list[Stream],
+        streams: Sequence[Stream],
         fps: float = 10.0,
         on_tick: Callable[[Tick], None] | None = None,
         *,
@@ -284,7 +284,7 @@ class TickJudge:
     the tick process and judges the readings here later, with the same rules and the tick's own times.
     """
 
-    def __init__(self, streams: list[Stream], stats: SyncStats, t0_ns: int, fault_after_ns: Mapping[str, int]):
+    def __init__(self, streams: Sequence[Stream], stats: SyncStats, t0_ns: int, fault_after_ns: Mapping[str, int]):
         self.streams = streams
         self.stats = stats
         self.t0 = t0_ns

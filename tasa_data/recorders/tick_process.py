@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -59,7 +59,8 @@ class _Ring:
             self.fd, self._mm = shm_file(size, "tasa-ticks")
         else:
             self.fd, self._mm = fd, mmap.mmap(fd, size)
-        self.head = np.ndarray((_N_HEAD,), dtype=np.int64, buffer=self._mm)
+        # The header (written, stop, done, t0, ready, rt flags); None once closed.
+        self.head: np.ndarray | None = np.ndarray((_N_HEAD,), dtype=np.int64, buffer=self._mm)
         self.times: list[np.ndarray] = []
         self.stamps: list[list[np.ndarray]] = []
         self.values: list[list[np.ndarray]] = []
@@ -74,7 +75,7 @@ class _Ring:
             )
 
     def close(self) -> None:
-        self.head = None  # type: ignore[assignment]
+        self.head = None
         self.times, self.stamps, self.values = [], [], []
         with contextlib.suppress(BufferError, ValueError):
             self._mm.close()
@@ -92,7 +93,7 @@ def _readers(streams: list[dict[str, Any]]) -> list[Callable[[np.ndarray, np.nda
     """One function per stream that copies its latest sample into a frame's (timestamp, value) views."""
     boards: dict[int, SampleBoard] = {}
     views: dict[str, Any] = {}
-    out = []
+    out: list[Callable[[np.ndarray, np.ndarray], None]] = []
     for s in streams:
         src = s["source"]
         if src["kind"] == "board":
@@ -141,6 +142,7 @@ def child_main(spec: dict[str, Any]) -> int:
     ring = _Ring(streams, int(spec["capacity"]), fd=int(spec["ring_fd"]))
     readers = _readers(streams)
     head = ring.head
+    assert head is not None  # a ring just opened
     head[_RT] = 1 if _set_fifo(int(spec["realtime_priority"])) else 0
     period = int(spec["period_ns"])
     spin = int(spec["spin_ns"])
@@ -188,7 +190,7 @@ def child_main(spec: dict[str, Any]) -> int:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def tick_sources(streams: list[Stream]) -> list[dict[str, Any]] | None:
+def tick_sources(streams: Sequence[Stream]) -> list[dict[str, Any]] | None:
     """The tick process's view of these streams, or None when one of them cannot be read from another process."""
     out = []
     for s in streams:
@@ -209,7 +211,7 @@ class ProcessSynchronizer:
 
     def __init__(
         self,
-        streams: list[Stream],
+        streams: Sequence[Stream],
         fps: float = 10.0,
         on_tick: Callable[[Tick], None] | None = None,
         *,
@@ -257,6 +259,8 @@ class ProcessSynchronizer:
         if self._thread is not None:
             raise RuntimeError("this synchronizer already ran; make a new one per episode")
         ring = self._ring = _Ring(self._sources, self.capacity)
+        head = ring.head
+        assert head is not None  # a ring just opened
         fds = {ring.fd}
         for src in self._sources:
             shared = src["source"].get("board") or src["source"].get("allegro") or {}
@@ -278,7 +282,7 @@ class ProcessSynchronizer:
                 [sys.executable, "-m", __name__, json.dumps(spec)], stdin=subprocess.DEVNULL, pass_fds=sorted(fds)
             )
             deadline = time.monotonic() + _SPAWN_TIMEOUT_S
-            while not ring.head[_READY]:
+            while not head[_READY]:
                 if self._proc.poll() is not None:
                     raise RuntimeError(
                         f"the tick process exited at start-up (exit code {self._proc.returncode}): see its log above"
@@ -289,8 +293,8 @@ class ProcessSynchronizer:
         except BaseException:
             self._teardown()
             raise
-        self.t0_ns = int(ring.head[_T0])
-        self.priority_applied = bool(ring.head[_RT])
+        self.t0_ns = int(head[_T0])
+        self.priority_applied = bool(head[_RT])
         capacity = n_ticks if n_ticks is not None else int(60 * self.fps)
         self.stats = SyncStats(self.fps, tuple(s.name for s in self.streams), capacity, self.late_after_ns)
         self._thread = threading.Thread(target=self._consume, name="tick-consumer", daemon=True)
@@ -330,7 +334,7 @@ class ProcessSynchronizer:
 
     def _consume_frames(self) -> None:
         ring = self._ring
-        assert ring is not None and self._proc is not None
+        assert ring is not None and ring.head is not None and self._proc is not None
         head, cap = ring.head, ring.capacity
         judge = TickJudge(self.streams, self.stats, int(self.t0_ns or 0), self._fault_after_ns)
         t0, period = int(self.t0_ns or 0), self.period_ns

@@ -1,8 +1,9 @@
 """The simulated rig: index-thumb kinematics, contact to taxels, a simulated operator, object tasks.
 
 Entry points: `tasa_data.sim.generate.generate_episode` / `write_dataset` (batch, no wire),
-`tasa_data.sim.world.World` + `rollout` (policies in the world), `tasa_data.sim.rig.SimRig` (the world
-behind the three wire-level fakes). Modules are imported lazily so `import tasa_data.sim` stays cheap.
+`tasa_data.sim.world.World` + `tasa_data.sim.policy_rollout.rollout` (policies in the world),
+`tasa_data.sim.rig.SimRig` (the world behind the three wire-level fakes). Modules are imported lazily so
+`import tasa_data.sim` stays cheap.
 """
 
 __all__ = ["SimRig", "World", "generate_episode", "get_preset", "rollout", "write_dataset"]
@@ -13,10 +14,14 @@ def __getattr__(name: str):
         from tasa_data.sim.rig import SimRig
 
         return SimRig
-    if name in ("World", "rollout"):
-        from tasa_data.sim import world
+    if name == "World":
+        from tasa_data.sim.world import World
 
-        return getattr(world, name)
+        return World
+    if name == "rollout":
+        from tasa_data.sim.policy_rollout import rollout
+
+        return rollout
     if name in ("generate_episode", "write_dataset"):
         from tasa_data.sim import generate
 

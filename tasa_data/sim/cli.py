@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tasa_data.cli import CliError, run_subcommands
+from tasa_data.cli import CliError, Subcommand, run_subcommands
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import get_profile
 
@@ -134,7 +134,7 @@ def _values(label: str) -> list[str]:
     return [kv.split("=", 1)[1] for kv in label.split()]
 
 
-COMMANDS = {
+COMMANDS: dict[str, Subcommand] = {
     "generate": (GenerateConfig, generate_main, "simulate episodes and write them as a LeRobot dataset"),
     "preview": (PreviewConfig, preview_main, "simulate a few episodes and print contact share / success"),
 }

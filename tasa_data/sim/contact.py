@@ -122,7 +122,7 @@ class ContactModel:
             in_contact[:, b] |= hit
             normal_force[:, a] += fn
             normal_force[:, b] += fn
-            if with_taxels:
+            if taxels is not None and taxel_force is not None:  # with_taxels
                 taxel_force[:, a] += self.taxel_load(taxels, a, point, force_a, n)
                 taxel_force[:, b] += self.taxel_load(taxels, b, point, -force_a, -n)
         if p.palm_contact:

@@ -39,6 +39,7 @@ _CLIP_OFFSET_M = {"front": (0.006, 0.002), "middle": (0.0, 0.0), "back": (-0.006
 _POSITION_DIFFICULTY = {"left": 1.6, "right": 1.1, "front": 1.8, "middle": 1.0, "back": 1.0}
 _APPROACH_GAP_M = 0.006
 _SLOT_CHAMFER_SCALE = 2.0  # a vending-machine coin slot has a wider lead-in than a pencil's opening
+PadLoad = tuple[np.ndarray, np.ndarray]  # one fingertip pad on the object: (contact point, force), each (B, 3)
 # The pencil's 0 deg axis is turned this much from the grasp's link axis, centring +-20 deg in the reach.
 _ANGLE_CENTRE_RAD = float(np.deg2rad(8.0))  # nominal gap between the leading point and the entrance at the grasp pose
 
@@ -158,17 +159,18 @@ class ObjectTask:
     # ----- state -----
     def _zero_state(self) -> None:
         B = self.B
-        self.gamma = np.zeros(B)
-        self.protrusion = self.par["protrusion"].copy()
+        # (B,) per episode, typed np.ndarray: the np.where updates in update() have no fixed shape type.
+        self.gamma: np.ndarray = np.zeros(B)
+        self.protrusion: np.ndarray = self.par["protrusion"].copy()
         self.entered = np.zeros(B, dtype=bool)
         self.blocked = np.zeros(B, dtype=bool)
         self.dropped = np.zeros(B, dtype=bool)
         self.broken = np.zeros(B, dtype=bool)
         self.success = np.zeros(B, dtype=bool)
-        self.depth = np.zeros(B)
-        self.push = np.zeros(B)
-        self.release_timer = np.zeros(B)
-        self.prev_depth = np.full(B, -1.0)
+        self.depth: np.ndarray = np.zeros(B)
+        self.push: np.ndarray = np.zeros(B)
+        self.release_timer: np.ndarray = np.zeros(B)
+        self.prev_depth: np.ndarray = np.full(B, -1.0)
 
     def initial_pose(self) -> np.ndarray:
         return self.q_grasp.copy()
@@ -240,7 +242,7 @@ class ObjectTask:
         self.success |= self.entered & held & (self.depth >= par["depth_req"]) & ~self.broken
         self.prev_depth = depth
 
-    def _pad_forces(self, st: KinState) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _pad_forces(self, st: KinState) -> tuple[dict[str, np.ndarray], np.ndarray, PadLoad, PadLoad, np.ndarray]:
         fr = self.frame(st)
         pen, fn = self.grip(fr)
         u = fr["u"]

@@ -188,7 +188,7 @@ class Operator:
         d = self.rng.standard_normal(q_touch.shape)
         g0 = g[0] / max(np.linalg.norm(g[0]), 1e-9)
         d -= (d @ g0) * g0
-        d *= self.rng.uniform(0.08, 0.2) / max(np.linalg.norm(d), 1e-9)
+        d *= self.rng.uniform(0.08, 0.2) / max(float(np.linalg.norm(d)), 1e-9)
         q2, _ = project_to_separation(self.kin, q_touch + d, *pair, 0.0, iters=6)
         return q2[0]
 

@@ -24,6 +24,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from tasa_data.hand import DEFAULT_PROFILE, PWM_GLOBAL_MAX, HandProfile
 from tasa_data.sim.operator import Operator
 from tasa_data.sim.presets import SimPreset, get_preset
 from tasa_data.sim.world import World
+
+if TYPE_CHECKING:
+    from tasa_data.drivers.allegro.can_link import CanLinkBus
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +74,7 @@ class SimRig:
         # as at a real rig; can_link=False puts it on an in-process python-can virtual bus instead.
         self.can_link = bool(can_link)
         self._hand_socket = str(self._tmp / "hand.sock")
-        self._link_bus = None
+        self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
         self._started = False
         self._build_world(self.seed)
@@ -130,7 +134,9 @@ class SimRig:
             damping=self.preset.rig_joint_damping_nms_per_rad, bus=self._link_bus,
         )  # fmt: skip
         self._nm_per_pwm = self.allegro.max_torque_nm / PWM_GLOBAL_MAX
-        self._tau_motor = np.zeros(prof.n_joints)  # cached by sim-world: the hand's lock is held in the callback
+        self._tau_motor: np.ndarray = np.zeros(
+            prof.n_joints
+        )  # cached by sim-world: the hand's lock is held in the callback
         self.allegro.set_external_torque(self._external_torque)
         self.xela = FakeXelaServer(
             layout="per_tip", rate_hz=self.preset.tactile_hz, source=self._xela_source, profile=prof, seed=self.seed

@@ -6,12 +6,13 @@ force, as on the torque-controlled Allegro. Stepped semi-implicitly (the contact
 goes into the denominator) so a 5 ms step stays stable against stiff tips. Everything is batched over
 B episodes; the batch generator steps many episodes at once, the rig steps one.
 
-`rollout(world, policy_fn, steps)` runs a policy at the dataset rate in the same world (no wire).
+`tasa_data.sim.policy_rollout.rollout(world, policy_fn, steps)` runs a policy at the dataset rate in
+this world (no wire).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,15 +138,17 @@ class World:
         """Sensor readings and ground truth at the current state; advances the sensor drift by sensor_dt."""
         st = self.kin.fk(self.q)
         c = self.contact.evaluate(st, self.qdot, with_taxels=True)
-        self_counts = self.sensor.noiseless(c.taxel_force)
-        ext_force = np.zeros_like(c.taxel_force)
+        taxel_force = c.taxel_force
+        assert taxel_force is not None  # evaluated with_taxels
+        self_counts = self.sensor.noiseless(taxel_force)
+        ext_force = np.zeros_like(taxel_force)
         ext_contact = np.zeros_like(c.in_contact)
         if self.objects is not None:
             ext_force, ext_contact = self.objects.taxel_load(st)
         ext_counts = self.sensor.noiseless(ext_force)
         if sensor_dt > 0.0:
             self.sensor.advance(sensor_dt)
-        raw = self.sensor.read(c.taxel_force + ext_force)
+        raw = self.sensor.read(taxel_force + ext_force)
         return Observation(
             self.q.copy(), self.qdot.copy(), raw, self_counts, ext_counts, c.in_contact, ext_contact, c.normal_force
         )
@@ -153,41 +156,3 @@ class World:
     def success(self) -> np.ndarray | None:
         """(B,) bool: the object task's success predicate so far (None for self-touch)."""
         return None if self.objects is None else self.objects.success.copy()
-
-
-@dataclass
-class Rollout:
-    """A policy rolled out in the world at the dataset rate (arrays (T, ...) for episode 0 of the batch)."""
-
-    frames: dict[str, np.ndarray]
-    ground_truth: dict[str, np.ndarray]
-    success: bool | None
-
-
-PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
-
-
-def rollout(world: World, policy_fn: PolicyFn, steps: int, fps: float = 10.0, reset: bool = True) -> Rollout:
-    """Run `policy_fn(q (n_joints,), tactile (n_tactile,)) -> q_cmd (n_joints,)` for `steps` ticks at `fps`.
-
-    Each tick the policy sees the measured joints and the baseline-subtracted tactile vector (the dataset's
-    `observation.state` / `observation.tactile`); its output is held as the follower target until the next
-    tick. Uses episode 0 of the world's batch. Frames follow the dataset contract (timing columns included).
-    """
-    from tasa_data.sim.generate import EpisodeRecorder
-
-    if reset:
-        world.reset()
-    rec = EpisodeRecorder(world, fps)
-    per_tick = max(1, round(1.0 / (fps * world.preset.dt_s)))
-    for _ in range(steps):
-        obs = rec.tick()  # records the target in force at the tick (the previous policy output)
-        q_cmd = np.asarray(policy_fn(obs.q[0], rec.last_tactile[0]), dtype=np.float64)
-        q_cmd = np.broadcast_to(q_cmd, world.q.shape)
-        for _ in range(per_tick):
-            world.step(q_cmd)
-    frames, gt = rec.finish()
-    succ = world.success()
-    return Rollout(
-        {k: v[0] for k, v in frames.items()}, {k: v[0] for k, v in gt.items()}, None if succ is None else bool(succ[0])
-    )

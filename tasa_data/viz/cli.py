@@ -89,7 +89,7 @@ def log_dataset_episode(cfg: VizConfig) -> Path | None:
     import rerun as rr
 
     from tasa_data.datasets.loading import DatasetLoadError, load_episodes
-    from tasa_data.datasets.writer import load_ground_truth
+    from tasa_data.datasets.sidecar import load_ground_truth
     from tasa_data.viz.blueprint import episode_blueprint
     from tasa_data.viz.logger import EpisodeLogger
 

@@ -1,6 +1,7 @@
 """The left Allegro Hand V4 over CAN (python-can), one file per job.
 
 - `protocol.py`: the V4 CAN frames as pure encoders and decoders (the wire format);
+- `config.py`: `AllegroConfig` (bus, gains, filter, safety limits) and the typed errors the driver raises;
 - `driver.py`: `AllegroHand`, the host-side PD loop at 333 Hz with its safety checks;
 - `process.py`: the same loop in a process of its own (`make_allegro_hand` picks the isolation);
 - `shm.py`: the shared-memory block between that process and its caller (numpy only);
@@ -14,14 +15,14 @@ The driver modules never import the fake; the CLI and the rig's backend registry
 from tasa_data.drivers._lazy import lazy_exports
 
 _EXPORTS = {
-    "AllegroConfig": "driver",
     "AllegroHand": "driver",
     "AllegroState": "driver",
-    "AllegroConfigError": "driver",
-    "AllegroConnectError": "driver",
-    "AllegroWatchdogError": "driver",
-    "AllegroBusError": "driver",
-    "AllegroTargetError": "driver",
+    "AllegroConfig": "config",
+    "AllegroConfigError": "config",
+    "AllegroConnectError": "config",
+    "AllegroWatchdogError": "config",
+    "AllegroBusError": "config",
+    "AllegroTargetError": "config",
     "AllegroError": "protocol",
     "AllegroFrameError": "protocol",
     "UnsupportedHardwareError": "protocol",

@@ -46,14 +46,21 @@ def link_pair(directory: str | os.PathLike[str]) -> tuple[str, str]:
 class CanLinkBus(can.BusABC):
     """One end of a CAN link: without `peer` it listens on `channel` (the hand), with `peer` it connects to it."""
 
-    def __init__(self, channel: str, peer: str | None = None, send_wait_s: float = 0.0, **kwargs: object) -> None:
+    def __init__(
+        self,
+        channel: str,
+        peer: str | None = None,
+        send_wait_s: float = 0.0,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: object,
+    ) -> None:
         self._own = str(channel)
         self._peer = None if peer in (None, "") else str(peer)
         self.send_wait_s = float(send_wait_s)
         self.frames_dropped = 0
         self._listener: socket.socket | None = None
         self._conn: socket.socket | None = None
-        super().__init__(channel=self._own, **kwargs)
+        super().__init__(channel=self._own, can_filters=can_filters, **kwargs)
         self.channel_info = f"tasa_link {self._own}" + ("" if self._peer is None else f" -> {self._peer}")
         try:
             if self._peer is None:

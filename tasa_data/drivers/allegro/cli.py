@@ -13,10 +13,12 @@ import contextlib
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from tasa_data.cli import CliError, run_subcommands
+from tasa_data.cli import CliError, Subcommand, run_subcommands
 from tasa_data.drivers.allegro.driver import AllegroConfig, AllegroError, AllegroHand, send_off
 from tasa_data.drivers.allegro.process import make_allegro_hand
 from tasa_data.hand import ALLEGRO_FINGERS, JOINTS_PER_FINGER, HandProfile
@@ -115,17 +117,23 @@ def _simulated(cfg: AllegroCliConfig) -> Iterator[None]:
     from tasa_data.drivers.allegro.fake import SimulatedAllegro
 
     # Start away from home (all joints at 0, clipped to the limits) so `home` has something to do.
-    profile = HandProfile(handedness=cfg.handedness)  # type: ignore[arg-type]
+    profile = _profile(cfg)
     start = profile.clip_to_limits(np.zeros(len(profile.all_joint_names)))
     with SimulatedAllegro(cfg.channel, handedness=cfg.handedness, device_id=cfg.device_id, initial_q=start):
         yield
 
 
+def _profile(cfg: AllegroCliConfig) -> HandProfile:
+    if cfg.handedness == "left":
+        return HandProfile(handedness="left")
+    if cfg.handedness == "right":
+        return HandProfile(handedness="right")
+    raise CliError(f"--handedness must be left or right, got {cfg.handedness!r}")
+
+
 @contextlib.contextmanager
 def _hand(cfg: AllegroCliConfig) -> Iterator[AllegroHand]:
-    if cfg.handedness not in ("left", "right"):
-        raise CliError(f"--handedness must be left or right, got {cfg.handedness!r}")
-    profile = HandProfile(handedness=cfg.handedness)  # type: ignore[arg-type]
+    profile = _profile(cfg)
     try:
         with _simulated(cfg), make_allegro_hand(_driver_config(cfg), profile=profile) as hand:
             yield hand
@@ -136,7 +144,7 @@ def _hand(cfg: AllegroCliConfig) -> Iterator[AllegroHand]:
         raise CliError(str(e)) from None
 
 
-def _deg_line(values: np.ndarray) -> str:
+def _deg_line(values: npt.NDArray[np.float64]) -> str:
     groups = []
     for f, finger in enumerate(ALLEGRO_FINGERS):
         part = values[f * JOINTS_PER_FINGER : (f + 1) * JOINTS_PER_FINGER]
@@ -144,7 +152,7 @@ def _deg_line(values: np.ndarray) -> str:
     return " | ".join(groups)
 
 
-def _health_line(h: dict) -> str:
+def _health_line(h: dict[str, Any]) -> str:
     def us(v: float | None) -> str:
         return "-" if v is None else f"{v:.0f}"
 
@@ -239,7 +247,7 @@ def cmd_off(cfg: OffConfig) -> int:
     return 0
 
 
-COMMANDS = {
+COMMANDS: dict[str, Subcommand] = {
     "info": (InfoConfig, cmd_info, "connect, print hardware info, joints and loop health"),
     "watch": (WatchConfig, cmd_watch, "print joints (deg) and PWM live"),
     "home": (HomeConfig, cmd_home, "move slowly to the home pose"),

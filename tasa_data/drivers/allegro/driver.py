@@ -14,29 +14,45 @@ from __future__ import annotations
 
 import atexit
 import logging
-import math
 import os
 import sys
 import threading
 import time
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import can
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.drivers.allegro import protocol as proto
+from tasa_data.drivers.allegro.config import (
+    IN_PROCESS_INTERFACES,
+    PD_ISOLATION,
+    AllegroBusError,
+    AllegroConfig,
+    AllegroConfigError,
+    AllegroConnectError,
+    AllegroTargetError,
+    AllegroWatchdogError,
+    per_joint,
+    resolve_hold_pose,
+    resolve_pwm_caps,
+)
 from tasa_data.drivers.allegro.protocol import (
     AllegroError,
     AllegroFrameError,
     HandInfo,
     UnsupportedHardwareError,
 )
-from tasa_data.drivers.errors import DeviceNotFoundError, DriverConfigError, StreamStaleError
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER, HandProfile
 
 __all__ = [
+    "INFO_KEYS",
+    "IN_PROCESS_INTERFACES",
+    "PD_ISOLATION",
     "AllegroBusError",
     "AllegroConfig",
     "AllegroConfigError",
@@ -48,101 +64,44 @@ __all__ = [
     "AllegroTargetError",
     "AllegroWatchdogError",
     "UnsupportedHardwareError",
+    "describe_bus",
     "send_off",
 ]
 
 log = logging.getLogger(__name__)
 
-PD_ISOLATION = ("auto", "process", "thread")
-# Interfaces whose buses only exist inside one process: a PD loop in another process could not reach them.
-IN_PROCESS_INTERFACES = frozenset({"virtual"})
-
+# What info() reports (HAND_INFO and SERIAL), every key present before the hand has answered.
+INFO_KEYS: tuple[str, ...] = (
+    "hw_version",
+    "hw_raw",
+    "fw_version",
+    "hand_type",
+    "serial",
+    "temperature_c",
+    "status",
+    "servo_on",
+    "over_temperature",
+    "comm_fault",
+)
 # Latency and rate figures are kept over this many recent cycles (about 12 s at 333 Hz).
 _RING = 4096
 _RATE_WINDOW = 333
 
-
-class AllegroConfigError(AllegroError, DriverConfigError):
-    """An AllegroConfig value is wrong (raised before the bus is touched)."""
-
-
-class AllegroConnectError(AllegroError, DeviceNotFoundError):
-    """The hand did not answer on the CAN bus during start-up."""
-
-
-class AllegroWatchdogError(AllegroError, StreamStaleError):
-    """Position frames stopped for longer than watchdog_s: torque was zeroed and the servos turned off."""
-
-
-class AllegroBusError(AllegroError):
-    """The CAN interface failed while the control loop was running (send or receive raised)."""
-
-
-class AllegroTargetError(AllegroError, ValueError):
-    """set_targets got the wrong number of values or a non-finite value."""
-
-
-@dataclass
-class AllegroConfig:
-    """How to reach the hand, the PD gains and filter, and the safety limits (safe defaults)."""
-
-    # python-can interface: "socketcan" (channel can0), "pcan" (channel PCAN_USBBUS1) or "virtual" (tests, sim).
-    interface: str = "socketcan"
-    # CAN channel name; for socketcan the bitrate is set with `ip link`, not here.
-    channel: str = "can0"
-    # Bus bitrate (bit/s); passed to interfaces that set it (pcan). The V4 hand runs at 1 Mbit/s.
-    bitrate: int = 1_000_000
-    # Further keyword arguments for can.Bus (interface specific, e.g. {"peer": ...} for the simulated link).
-    bus_kwargs: dict[str, str] = field(default_factory=dict)
-    # Where the PD loop runs: "process" (its own process, so no thread of the recorder can hold the GIL it
-    # needs), "thread" (a thread of this process), or "auto": a process unless the bus object is passed in or
-    # the interface only exists inside this process ("virtual"). See tasa_data.drivers.allegro.process.
-    pd_isolation: str = "auto"
-    # Allegro device id (0..3), the low two bits of every wire id; 0 unless the hand was reconfigured.
-    device_id: int = 0
-    # Expected hand side; None takes the hand profile's. A HAND_INFO that disagrees only warns.
-    handedness: str | None = None
-    # Proportional gain, PWM counts per rad: one value for all joints or one per joint (bus order).
-    kp: float | list[float] = 600.0
-    # Derivative gain, PWM counts per rad/s: one value or one per joint.
-    kd: float | list[float] = 15.0
-    # (a, b, c) of the vendor filter x_f = a x_f + b x_prev + c x, used on positions and velocities.
-    # The vendor's (0.6, 0.198, 0.198) has a DC gain of 0.99 (a 1 percent position bias); (0.6, 0.2, 0.2) has none.
-    filter_coeffs: tuple[float, float, float] = (0.6, 0.2, 0.2)
-    # Per-joint PWM caps; None uses the hand profile's. May only lower them (one value or one per joint).
-    pwm_caps: float | list[float] | None = None
-    # Position stream period the hand is asked for (ms); 3 ms is the hand's 333 Hz.
-    period_ms: int = 3
-    # Torque off (zero PWM, then SYSTEM_OFF) when no complete set of position frames came for this long (s).
-    watchdog_s: float = 0.015
-    # No set_targets for this long (s): hold the target in force instead of moving on towards an old goal.
-    stale_target_s: float = 0.5
-    # Largest change of any joint's target per control cycle (rad); 0.02 rad per 3 ms is 6.7 rad/s.
-    max_step_rad: float = 0.02
-    # Pose (degrees, 16, bus order) for joints not given by a subset target; None: the profile's hold pose.
-    hold_pose_deg: list[float] | None = None
-    # How long start-up waits for each reply and for the first position frames (s).
-    connect_timeout_s: float = 1.0
-    # Process-wide GIL switch interval set while connected (s); None leaves Python's 5 ms. Every CAN send and
-    # receive releases the GIL, and getting it back from a CPU-bound thread waits up to this long, several
-    # times per cycle: 0.1 ms keeps p99 latency under 1 ms with a busy recorder (benchmarks/bench_allegro.py).
-    gil_switch_interval_s: float | None = 0.0001
-    # SCHED_FIFO priority for the `allegro-pd` thread (Linux; needs root, CAP_SYS_NICE or an rtprio limit in
-    # /etc/security/limits.conf). It then runs the moment its frames arrive instead of queueing behind other
-    # processes for the CPU. 0 keeps the normal scheduler; when not permitted the loop runs without it (logged).
-    realtime_priority: int = 50
-
-    def resolved_handedness(self, profile: HandProfile) -> str:
-        return profile.handedness if self.handedness is None else self.handedness
+_T = TypeVar("_T")
+# One control cycle as the loop publishes it: (q, qdot, pwm, arrival ns, cycle, target in force); tuples from
+# the loop, arrays when read back from the PD process's shared block.
+Snapshot = tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike, int, int, npt.ArrayLike]
+# The caller's latest target as the loop reads it: (16 targets, set time ns).
+Desired = tuple[tuple[float, ...], int]
 
 
 @dataclass(frozen=True)
 class AllegroState:
     """One control cycle's view of the hand: 16-vectors in bus order, monotonic ns of the 4th frame's arrival."""
 
-    q: np.ndarray  # measured joint positions (rad), as decoded (unfiltered)
-    qdot: np.ndarray  # filtered joint velocities (rad/s)
-    pwm: np.ndarray  # PWM commanded in this cycle (counts, after the caps)
+    q: npt.NDArray[np.float64]  # measured joint positions (rad), as decoded (unfiltered)
+    qdot: npt.NDArray[np.float64]  # filtered joint velocities (rad/s)
+    pwm: npt.NDArray[np.float64]  # PWM commanded in this cycle (counts, after the caps)
     timestamp_ns: int
     cycle: int
 
@@ -167,52 +126,48 @@ class _Counters:
     lat_max_ns: int = 0
 
 
-def _per_joint(value: float | Sequence[float], name: str, n: int) -> tuple[float, ...]:
-    if isinstance(value, int | float):
-        values = (float(value),) * n
-    else:
-        values = tuple(float(v) for v in value)
-        if len(values) != n:
-            raise AllegroConfigError(f"Allegro {name} has {len(values)} values, expected 1 or {n} (bus order)")
-    if any(not math.isfinite(v) or v < 0 for v in values):
-        raise AllegroConfigError(f"Allegro {name} must be finite and >= 0, got {values}")
-    return values
-
-
 def send_off(bus: can.BusABC, device_id: int = 0) -> None:
     """The shut-down sequence on its own: stop the position stream (SET_PERIOD 0), then SYSTEM_OFF."""
     bus.send(proto.frame(proto.SET_PERIOD, proto.encode_period(0, 0, 0), device_id))
     bus.send(proto.frame(proto.SYSTEM_OFF, b"", device_id))
 
 
+def describe_bus(config: AllegroConfig, bus: can.BusABC | None = None) -> str:
+    """The bus as error messages name it: the injected bus object's class and channel, else the config's."""
+    if bus is None:
+        return f"{config.interface} channel {config.channel!r} (device_id {config.device_id})"
+    info = str(getattr(bus, "channel_info", "") or "")
+    detail = "" if info in ("", "unknown") else f" {info!r}"
+    return f"injected {type(bus).__name__}{detail} (device_id {config.device_id})"
+
+
 class AllegroHand:
     """An Allegro Hand V4 on CAN, position-controlled by the host PD loop on the `allegro-pd` thread."""
 
-    def __init__(self, config: AllegroConfig, bus: can.BusABC | None = None, profile: HandProfile = DEFAULT_PROFILE):
+    def __init__(
+        self, config: AllegroConfig, bus: can.BusABC | None = None, profile: HandProfile = DEFAULT_PROFILE
+    ) -> None:
         self.config = config
         self.profile = profile
         self._n = len(profile.all_joint_names)
-        self._validate()
-        self._where = f"{config.interface} channel {config.channel!r} (device_id {config.device_id})"
+        config.validate(profile)
+        # Error messages name the bus in use: an injected one by its class and channel, never the config's.
+        self._where = describe_bus(config, bus)
         self._bus = bus
         self._own_bus = bus is None
         limits = profile.joint_limits_all
         self._lo = tuple(float(x) for x in limits[:, 0])
         self._hi = tuple(float(x) for x in limits[:, 1])
-        if config.hold_pose_deg is None:
-            hold = profile.hold_pose_all
-        else:
-            hold = np.clip(np.deg2rad(np.asarray(config.hold_pose_deg, dtype=np.float64)), limits[:, 0], limits[:, 1])
-        self._hold = hold.astype(np.float64)
+        self._hold = resolve_hold_pose(config, profile)
         self._active = list(profile.active_joint_indices)
         self._gains: tuple[tuple[float, ...], tuple[float, ...]] = (
-            _per_joint(config.kp, "kp", self._n),
-            _per_joint(config.kd, "kd", self._n),
+            per_joint(config.kp, "kp", self._n),
+            per_joint(config.kd, "kd", self._n),
         )
-        self._caps = self._resolve_caps()
+        self._caps = resolve_pwm_caps(config, profile)
         # Shared with the loop by reference swap (never mutated in place): (targets tuple, set time ns).
-        self._desired: tuple[tuple[float, ...], int] | None = None
-        self._snapshot: tuple | None = None  # (q, qdot, pwm, t_ns, cycle, target) tuples
+        self._desired: Desired | None = None
+        self._snapshot: Snapshot | None = None
         self._info: HandInfo | None = None
         self._serial: str | None = None
         self._info_request = False
@@ -223,71 +178,21 @@ class AllegroHand:
         self._thread: threading.Thread | None = None
         self._connected = False
         self._started_ns = 0
-        self._atexit_ref: object | None = None
+        self._atexit_ref: Callable[[], None] | None = None
         self._prev_switch_interval: float | None = None
         self.realtime_applied = False  # SCHED_FIFO granted to the PD thread (set when it starts)
 
     # ----- configuration -----
-    def _validate(self) -> None:
-        c = self.config
-        if not 0 <= c.device_id <= proto.DEVICE_ID_MAX:
-            raise AllegroConfigError(f"Allegro device_id {c.device_id} out of range 0..{proto.DEVICE_ID_MAX}")
-        side = c.resolved_handedness(self.profile)
-        if side not in ("left", "right"):
-            raise AllegroConfigError(f"Allegro handedness must be 'left' or 'right', got {side!r}")
-        if side != self.profile.handedness:
-            raise AllegroConfigError(
-                f"Allegro handedness {side!r} disagrees with the hand profile's {self.profile.handedness!r}: "
-                "the joint limits come from the profile, so set both to the hand you have"
-            )
-        a, b, cc = (float(x) for x in c.filter_coeffs)
-        if not (0.0 <= a < 1.0 and b >= 0.0 and cc > 0.0 and a + b + cc <= 1.0 + 1e-9):
-            raise AllegroConfigError(
-                f"Allegro filter_coeffs {tuple(c.filter_coeffs)} must be a in [0, 1), b >= 0, c > 0, a + b + c <= 1"
-            )
-        for name, v in (("watchdog_s", c.watchdog_s), ("stale_target_s", c.stale_target_s)):
-            if not v > 0:
-                raise AllegroConfigError(f"Allegro {name} must be > 0 s, got {v}")
-        if not c.max_step_rad > 0:
-            raise AllegroConfigError(f"Allegro max_step_rad must be > 0 rad per cycle, got {c.max_step_rad}")
-        if not 1 <= c.period_ms <= proto.INT16_MAX:
-            raise AllegroConfigError(f"Allegro period_ms must be >= 1 ms, got {c.period_ms}")
-        if c.watchdog_s * 1000.0 < 2 * c.period_ms:
-            raise AllegroConfigError(
-                f"Allegro watchdog_s {c.watchdog_s} s is under two position periods ({c.period_ms} ms each)"
-            )
-        if c.hold_pose_deg is not None and len(c.hold_pose_deg) != self._n:
-            raise AllegroConfigError(f"Allegro hold_pose_deg has {len(c.hold_pose_deg)} values, expected {self._n}")
-        if not 0 <= c.realtime_priority <= 99:
-            raise AllegroConfigError(f"Allegro realtime_priority must be 0..99 (0: normal), got {c.realtime_priority}")
-        if c.pd_isolation not in PD_ISOLATION:
-            raise AllegroConfigError(f"Allegro pd_isolation must be one of {PD_ISOLATION}, got {c.pd_isolation!r}")
-        if c.gil_switch_interval_s is not None and not c.gil_switch_interval_s > 0:
-            raise AllegroConfigError(
-                f"Allegro gil_switch_interval_s must be > 0 or None, got {c.gil_switch_interval_s}"
-            )
-
-    def _resolve_caps(self) -> tuple[float, ...]:
-        profile_caps = tuple(float(x) for x in self.profile.pwm_caps_all)
-        if self.config.pwm_caps is None:
-            return profile_caps
-        caps = _per_joint(self.config.pwm_caps, "pwm_caps", self._n)
-        over = [i for i, (c, p) in enumerate(zip(caps, profile_caps)) if c > p]
-        if over:
-            names = ", ".join(f"{self.profile.all_joint_names[i]} {caps[i]:g} > {profile_caps[i]:g}" for i in over)
-            raise AllegroConfigError(f"Allegro pwm_caps may only lower the hand profile's caps: {names}")
-        return tuple(float(math.floor(c)) for c in caps)
-
     @property
-    def pwm_caps(self) -> np.ndarray:
+    def pwm_caps(self) -> npt.NDArray[np.float64]:
         """The per-joint PWM caps in force (16, bus order)."""
         return np.asarray(self._caps, dtype=np.float64)
 
     def set_gains(self, kp: float | Sequence[float] | None = None, kd: float | Sequence[float] | None = None) -> None:
         """Change the PD gains while running (one value or one per joint); takes effect at the next cycle."""
         old_kp, old_kd = self._gains
-        new_kp = old_kp if kp is None else _per_joint(kp, "kp", self._n)
-        new_kd = old_kd if kd is None else _per_joint(kd, "kd", self._n)
+        new_kp = old_kp if kp is None else per_joint(kp, "kp", self._n)
+        new_kd = old_kd if kd is None else per_joint(kd, "kd", self._n)
         self._gains = (new_kp, new_kd)
 
     # ----- lifecycle -----
@@ -312,12 +217,17 @@ class AllegroHand:
             return
         c = self.config
         if self._bus is None:
+            kwargs: dict[str, Any] = {"bitrate": c.bitrate, **c.bus_kwargs}
             try:
-                self._bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **c.bus_kwargs)
+                self._bus = can.Bus(interface=c.interface, channel=c.channel, **kwargs)
             except (can.CanError, OSError, ValueError, ImportError) as e:
+                hint = (
+                    f" (`sudo ip link set {c.channel} up type can bitrate {c.bitrate}`)"
+                    if c.interface == "socketcan"
+                    else ""
+                )
                 raise AllegroConnectError(
-                    f"cannot open CAN {self._where}: {e}: check the adapter is plugged in and the interface is up "
-                    "(`ip link set can0 up type can bitrate 1000000` for socketcan)"
+                    f"cannot open CAN {self._where}: {e}: check the adapter is plugged in and the interface is up{hint}"
                 ) from None
             self._own_bus = True
         bus = self._bus
@@ -328,9 +238,9 @@ class AllegroHand:
         try:
             self._flush_input()
             bus.send(proto.frame(proto.SYSTEM_OFF, b"", dev))
-            info = self._request(proto.HAND_INFO, proto.decode_hand_info, "HAND_INFO")
+            info = self._query(proto.HAND_INFO, proto.decode_hand_info, "HAND_INFO")
             proto.check_hw_version(info, self._where)
-            serial = self._request(proto.SERIAL, proto.decode_serial, "SERIAL")
+            serial = self._query(proto.SERIAL, proto.decode_serial, "SERIAL")
             self._info, self._serial = info, serial
             side = c.resolved_handedness(self.profile)
             if info.handedness != side:
@@ -444,7 +354,7 @@ class AllegroHand:
             if self._bus.recv(timeout=0.0) is None:
                 return
 
-    def _request(self, msg_id: int, decode, what: str):
+    def _query(self, msg_id: int, decode: Callable[[bytes | bytearray], _T], what: str) -> _T:
         """Send an RTR for `msg_id` and decode the reply, skipping unrelated frames until connect_timeout_s."""
         assert self._bus is not None
         c = self.config
@@ -467,7 +377,7 @@ class AllegroHand:
                 raise AllegroFrameError(f"Allegro hand on {self._where}: {e}: check the hand firmware") from None
 
     # ----- targets -----
-    def set_targets(self, q: Sequence[float] | np.ndarray) -> None:
+    def set_targets(self, q: npt.ArrayLike) -> None:
         """Joint targets (rad): 16 in bus order, or the profile's n_joints active joints (others held).
 
         Values outside the joint limits are clipped (counted in health()["targets_clipped"]); the PD loop then
@@ -492,7 +402,7 @@ class AllegroHand:
             self._targets_clipped += 1
         self._desired = (tuple(clipped.tolist()), time.monotonic_ns())
 
-    def target(self) -> tuple[np.ndarray, int] | None:
+    def target(self) -> tuple[npt.NDArray[np.float64], int] | None:
         """The target in force in the PD loop (after rate limiting) and the ns time of the cycle that used it."""
         snap = self._snapshot
         if snap is None:
@@ -522,11 +432,14 @@ class AllegroHand:
         """Ask the hand for a fresh HAND_INFO (temperature, status); the loop sends the RTR after its next cycle."""
         self._info_request = True
 
-    def info(self) -> dict:
-        """Hardware and firmware version, hand type, serial, temperature and status from HAND_INFO."""
+    def info(self) -> dict[str, Any]:
+        """Hardware and firmware version, hand type, serial, temperature and status from HAND_INFO.
+
+        Every key is there from the start: None until the hand has answered HAND_INFO (and SERIAL).
+        """
         i = self._info
         if i is None:
-            return {"serial": self._serial}
+            return {**dict.fromkeys(INFO_KEYS), "serial": self._serial}
         return {
             "hw_version": i.hw_version,
             "hw_raw": f"0x{i.hw_raw:04x}",
@@ -540,15 +453,16 @@ class AllegroHand:
             "comm_fault": i.comm_fault,
         }
 
-    def health(self) -> dict:
+    def health(self) -> dict[str, Any]:
         """Loop figures: cycles, rate, latency (4th position frame in -> 4th torque frame out), error counters."""
         k = self._counters
         n = k.cycles
         now = time.monotonic_ns()
         snap = self._snapshot
-        out: dict = {
+        out: dict[str, Any] = {
             "connected": self._connected,
             "pd_isolation": "thread",
+            "pd_pid": None,
             "realtime": self.realtime_applied,
             "cycles": n,
             "rate_hz": 0.0,
@@ -561,6 +475,7 @@ class AllegroHand:
             "malformed_frames": k.malformed_frames,
             "unknown_frames": k.unknown_frames,
             "error_frames": k.error_frames,
+            "other_frames": k.other_frames,
             "incomplete_cycles": k.incomplete_cycles,
             "dropped_cycles": k.dropped_cycles,
             "watchdog_trips": k.watchdog_trips,

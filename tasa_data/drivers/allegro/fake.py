@@ -27,14 +27,16 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.drivers.allegro import protocol as proto
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER, PWM_GLOBAL_MAX, HandProfile
 
-ExternalTorque = Callable[[np.ndarray, np.ndarray], np.ndarray]
+ExternalTorque = Callable[[npt.NDArray[np.float64], npt.NDArray[np.float64]], npt.ArrayLike]
 
 # Integration sub-step (s): small against the default dynamics' time constants and the 3 ms period.
 _SUBSTEP_S = 0.0005
@@ -70,7 +72,7 @@ class SimulatedAllegro:
         fw_version: int = 0x0400,
         hw_minor: int = 0,
         temperature_c: int = 35,
-        initial_q: np.ndarray | None = None,
+        initial_q: npt.ArrayLike | None = None,
         max_torque_nm: float = 0.7,
         inertia: float = 2e-4,
         damping: float = 0.01,
@@ -96,7 +98,9 @@ class SimulatedAllegro:
         self.answer_rtr = answer_rtr
         self.drop_rate = float(drop_rate)
         self.max_backlog_sets = int(max_backlog_sets)
-        self.profile = dataclasses.replace(profile, handedness=handedness)
+        if handedness not in ("left", "right"):
+            raise ValueError(f"simulated Allegro handedness must be 'left' or 'right', got {handedness!r}")
+        self.profile = dataclasses.replace(profile, handedness="left" if handedness == "left" else "right")
         self._n = len(self.profile.all_joint_names)
         self._nf = self._n // JOINTS_PER_FINGER
         limits = self.profile.joint_limits_all
@@ -155,23 +159,23 @@ class SimulatedAllegro:
 
     # ----- true state and the world's hook -----
     @property
-    def q(self) -> np.ndarray:
+    def q(self) -> npt.NDArray[np.float64]:
         """True joint positions (rad, 16, bus order)."""
         with self._lock:
             return self._q.copy()
 
     @property
-    def qdot(self) -> np.ndarray:
+    def qdot(self) -> npt.NDArray[np.float64]:
         with self._lock:
             return self._qd.copy()
 
     @property
-    def pwm(self) -> np.ndarray:
+    def pwm(self) -> npt.NDArray[np.float64]:
         """PWM the motors apply now (zero while the servos are off)."""
         with self._lock:
             return self._pwm.copy()
 
-    def set_q(self, q: np.ndarray) -> None:
+    def set_q(self, q: npt.ArrayLike) -> None:
         """Place the joints (clipped to the hard stops) at rest, e.g. to start a test from a known pose."""
         with self._lock:
             self._q = np.clip(np.asarray(q, dtype=np.float64), self._lo, self._hi)
@@ -193,7 +197,7 @@ class SimulatedAllegro:
     def streaming(self) -> bool:
         return self._period_ms > 0 and self._servo_on and not self._paused
 
-    def stream_stats(self) -> dict:
+    def stream_stats(self) -> dict[str, Any]:
         """Sets of 4 position frames sent, sets sent late (catching up), periods skipped, achieved rate."""
         elapsed = None if self._stream_t0 is None else time.monotonic() - self._stream_t0
         return {

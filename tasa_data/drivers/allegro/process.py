@@ -27,18 +27,23 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from multiprocessing.connection import Connection
+from typing import Any
 
-from tasa_data.drivers.allegro import driver as _allegro
-from tasa_data.drivers.allegro.driver import (
+import can
+
+from tasa_data.drivers.allegro import config as _config
+from tasa_data.drivers.allegro import protocol as _protocol
+from tasa_data.drivers.allegro.config import (
     IN_PROCESS_INTERFACES,
     AllegroBusError,
     AllegroConfig,
     AllegroConfigError,
     AllegroConnectError,
-    AllegroError,
-    AllegroHand,
 )
+from tasa_data.drivers.allegro.driver import AllegroHand, Desired, Snapshot
+from tasa_data.drivers.allegro.protocol import AllegroError
 from tasa_data.drivers.allegro.shm import (
     _PWM,
     _Q,
@@ -66,7 +71,7 @@ _REQUEST_TIMEOUT_S = 5.0
 _POLL_S = 0.02
 
 
-def resolve_isolation(config: AllegroConfig, bus: object | None = None) -> str:
+def resolve_isolation(config: AllegroConfig, bus: can.BusABC | None = None) -> str:
     """ "process" or "thread" for this config; raises AllegroConfigError when "process" cannot work."""
     want = config.pd_isolation
     in_process = config.interface in IN_PROCESS_INTERFACES
@@ -88,17 +93,26 @@ def resolve_isolation(config: AllegroConfig, bus: object | None = None) -> str:
 
 
 def make_allegro_hand(
-    config: AllegroConfig, bus: object | None = None, profile: HandProfile = DEFAULT_PROFILE
+    config: AllegroConfig, bus: can.BusABC | None = None, profile: HandProfile = DEFAULT_PROFILE
 ) -> AllegroHand:
     """The driver for this config: `AllegroHandProcess` or the in-process `AllegroHand` (see pd_isolation)."""
     if resolve_isolation(config, bus) == "process":
         return AllegroHandProcess(config, profile=profile)
-    return AllegroHand(config, bus=bus, profile=profile)  # type: ignore[arg-type]
+    return AllegroHand(config, bus=bus, profile=profile)
+
+
+# The typed errors a PD process reports by class name over the pipe, rebuilt on the caller's side.
+_ERRORS: dict[str, type[AllegroError]] = {
+    name: cls
+    for module in (_protocol, _config)
+    for name, cls in vars(module).items()
+    if isinstance(cls, type) and issubclass(cls, AllegroError)
+}
 
 
 def _error_from(name: str, message: str) -> AllegroError:
-    cls = getattr(_allegro, name, None)
-    if isinstance(cls, type) and issubclass(cls, AllegroError):
+    cls = _ERRORS.get(name)
+    if cls is not None:
         with contextlib.suppress(Exception):
             return cls(message)
     return AllegroError(message)
@@ -115,11 +129,12 @@ class _SharedHand(AllegroHand):
     def __init__(self, config: AllegroConfig, profile: HandProfile, block: _Block) -> None:
         self._block = block
         self._tgt_seen = 0
-        self._tgt_cache: tuple[tuple[float, ...], int] | None = None
+        self._tgt_cache: Desired | None = None
+        self._snap_local: Snapshot | None = None
         super().__init__(config, bus=None, profile=profile)
 
-    @property  # type: ignore[override]
-    def _desired(self) -> tuple[tuple[float, ...], int] | None:
+    @property
+    def _desired(self) -> Desired | None:
         ints = self._block.ints
         seq = int(ints[_TGT_SEQ])
         if seq == self._tgt_seen or seq & 1:  # unchanged, or the caller is writing it right now
@@ -133,21 +148,15 @@ class _SharedHand(AllegroHand):
         return self._tgt_cache
 
     @_desired.setter
-    def _desired(self, value: tuple[tuple[float, ...], int] | None) -> None:
+    def _desired(self, value: Desired | None) -> None:
         self._tgt_cache = value
 
-    @property  # type: ignore[override]
-    def _snapshot(self) -> tuple | None:
+    @property
+    def _snapshot(self) -> Snapshot | None:
         return self._snap_local
 
-    def _fail(self, err: AllegroError) -> None:
-        # Flag the error before the torque-off frames go out: a caller that sees the hand go off then
-        # always finds the reason in error().
-        self._block.ints[_STATUS] = 1
-        super()._fail(err)
-
     @_snapshot.setter
-    def _snapshot(self, snap: tuple | None) -> None:
+    def _snapshot(self, snap: Snapshot | None) -> None:
         self._snap_local = snap
         if snap is None:
             return
@@ -162,6 +171,12 @@ class _SharedHand(AllegroHand):
         ints[_ST_T] = t_ns
         ints[_ST_CYCLE] = cycle
         ints[_ST_SEQ] += 1
+
+    def _fail(self, err: AllegroError) -> None:
+        # Flag the error before the torque-off frames go out: a caller that sees the hand go off then
+        # always finds the reason in error().
+        self._block.ints[_STATUS] = 1
+        super()._fail(err)
 
 
 def _child_main(conn: Connection) -> None:
@@ -208,7 +223,7 @@ def _child_main(conn: Connection) -> None:
         block.close()
 
 
-def _serve(hand: _SharedHand, req: tuple) -> tuple:
+def _serve(hand: _SharedHand, req: tuple[Any, ...]) -> tuple[Any, ...]:
     op = req[0]
     try:
         if op == "health":
@@ -241,21 +256,22 @@ class AllegroHandProcess(AllegroHand):
         self._block: _Block | None = None
         self._write_lock = threading.Lock()
         self._req_lock = threading.Lock()
-        self._snap_cache: tuple | None = None
+        self._snap_cache: Snapshot | None = None
         self._snap_seen = 0
+        self._desired_local: Desired | None = None
         super().__init__(config, bus=None, profile=profile)
-        self._proc: subprocess.Popen | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self._conn: Connection | None = None
         self._remote_error: AllegroError | None = None
-        self._info_cache: dict = {}
+        self._info_cache: dict[str, Any] = super().info()
 
     # ----- shared block: targets out, state in -----
-    @property  # type: ignore[override]
-    def _desired(self) -> tuple[tuple[float, ...], int] | None:
+    @property
+    def _desired(self) -> Desired | None:
         return self._desired_local
 
     @_desired.setter
-    def _desired(self, value: tuple[tuple[float, ...], int] | None) -> None:
+    def _desired(self, value: Desired | None) -> None:
         self._desired_local = value
         b = self._block
         if value is None or b is None:
@@ -266,8 +282,8 @@ class AllegroHandProcess(AllegroHand):
             b.ints[_TGT_T] = value[1]
             b.ints[_TGT_SEQ] += 1
 
-    @property  # type: ignore[override]
-    def _snapshot(self) -> tuple | None:
+    @property
+    def _snapshot(self) -> Snapshot | None:
         b = self._block
         if b is None:
             return self._snap_cache
@@ -294,10 +310,10 @@ class AllegroHandProcess(AllegroHand):
         return self._snap_cache
 
     @_snapshot.setter
-    def _snapshot(self, value: tuple | None) -> None:
+    def _snapshot(self, value: Snapshot | None) -> None:
         self._snap_cache = value
 
-    def shared_state(self) -> dict | None:
+    def shared_state(self) -> dict[str, int] | None:
         """How another process reads this hand's latest state (`SharedStateView`, started with this `fd` in its
         `pass_fds`); None while disconnected."""
         b = self._block
@@ -339,7 +355,7 @@ class AllegroHandProcess(AllegroHand):
                 ) from None
             if reply[0] != "ready":
                 raise _error_from(reply[1], reply[2])
-            self._info_cache = dict(reply[1])
+            self._info_cache = {**super().info(), **reply[1]}
             self._serial = self._info_cache.get("serial")
         except BaseException:
             with contextlib.suppress(OSError):
@@ -387,7 +403,7 @@ class AllegroHandProcess(AllegroHand):
             self._block = None
 
     # ----- the pipe -----
-    def _request(self, req: tuple, timeout: float = _REQUEST_TIMEOUT_S):
+    def _request(self, req: tuple[Any, ...], timeout: float = _REQUEST_TIMEOUT_S) -> Any:
         with self._req_lock:
             conn, proc = self._conn, self._proc
             if conn is None or proc is None:
@@ -431,7 +447,7 @@ class AllegroHandProcess(AllegroHand):
             )
         return self._remote_error
 
-    def set_gains(self, kp=None, kd=None) -> None:  # type: ignore[override]
+    def set_gains(self, kp: float | Sequence[float] | None = None, kd: float | Sequence[float] | None = None) -> None:
         super().set_gains(kp, kd)  # validates here
         if self._connected:
             kp_all, kd_all = self._gains
@@ -441,21 +457,26 @@ class AllegroHandProcess(AllegroHand):
         if self._connected:
             self._request(("request_info",))
 
-    def info(self) -> dict:
+    def info(self) -> dict[str, Any]:
         if self._connected:
             with contextlib.suppress(AllegroError):
-                self._info_cache = self._request(("info",))
+                self._info_cache = {**self._info_cache, **self._request(("info",))}
         return dict(self._info_cache)
 
-    def health(self) -> dict:
-        """The PD loop's figures (from its process), plus pd_isolation and the PD process's pid."""
+    def health(self) -> dict[str, Any]:
+        """The PD loop's figures (from its process), plus pd_isolation and the PD process's pid.
+
+        The same keys as `AllegroHand.health()` at all times: while disconnected (or when the PD process does
+        not answer) the loop's own figures read as a hand with no cycles.
+        """
+        out: dict[str, Any] | None = None
         if self._connected:
             try:
                 out = self._request(("health",))
             except AllegroError as e:
-                out = {"connected": False, "cycles": 0, "rate_hz": 0.0, "error": str(e)}
-        else:
-            out = {"connected": False, "cycles": 0, "rate_hz": 0.0, "error": None}
+                out = {**super().health(), "connected": False, "error": str(e)}
+        if out is None:
+            out = super().health()
         out["targets_clipped"] = self._targets_clipped
         out["pd_isolation"] = "process"
         out["pd_pid"] = self.pd_pid

@@ -11,11 +11,16 @@ import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from tasa_data.drivers.errors import DriverError
 from tasa_data.hand import ALLEGRO_FINGERS, JOINTS_PER_FINGER
+
+if TYPE_CHECKING:  # annotations only: the wire format needs no numpy at run time
+    import numpy as np
+    import numpy.typing as npt
 
 # ----- message ids (before the device-id shift) -----
 SYSTEM_ON = 0x40
@@ -117,7 +122,7 @@ def decode_finger_pose(data: bytes | bytearray) -> tuple[float, ...]:
     return tuple(c * RAD_PER_COUNT for c in _FINGER.unpack(data))
 
 
-def encode_finger_pose(q: Sequence[float]) -> bytes:
+def encode_finger_pose(q: Sequence[float] | npt.NDArray[np.floating[Any]]) -> bytes:
     """A FINGER_POSE payload for one finger's 4 joint angles (rad): what the hand sends."""
     if len(q) != JOINTS_PER_FINGER:
         raise ValueError(f"a finger has {JOINTS_PER_FINGER} joints, got {len(q)} angles")

@@ -1,6 +1,6 @@
 """The Allegro PD process's shared-memory block: its layout, the mapping, and a read-only view of the state.
 
-Kept apart from `allegro_process` (which imports python-can and the driver) so the tick process can read
+Kept apart from `process.py` (which imports python-can and the driver) so the tick process can read
 the hand's latest state with nothing but numpy loaded. Targets go from the caller to the PD process and
 each cycle's state comes back, each behind a sequence number that is odd while it is written.
 """
@@ -12,8 +12,10 @@ import mmap
 import os
 import tempfile
 import time
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 # int64 slots of the shared block
 _TGT_SEQ, _TGT_T, _ST_SEQ, _ST_T, _ST_CYCLE, _STATUS, _N_INTS = 0, 1, 2, 3, 4, 5, 8
@@ -44,8 +46,8 @@ class _Block:
                 self.fd = fd
             else:
                 os.close(fd)
-        self.ints = np.ndarray((_N_INTS,), dtype=np.int64, buffer=self._mm)
-        vecs = np.ndarray((_N_VECS * n,), dtype=np.float64, buffer=self._mm, offset=_INT_BYTES)
+        self.ints: npt.NDArray[np.int64] = np.ndarray((_N_INTS,), dtype=np.int64, buffer=self._mm)
+        vecs: npt.NDArray[np.float64] = np.ndarray((_N_VECS * n,), dtype=np.float64, buffer=self._mm, offset=_INT_BYTES)
         self.vec = [vecs[i * n : (i + 1) * n] for i in range(_N_VECS)]
 
     @staticmethod
@@ -55,7 +57,7 @@ class _Block:
 
     def close(self, unlink: bool = False) -> None:
         # The numpy views must go before the mapping can be closed.
-        self.ints = None  # type: ignore[assignment]
+        self.ints = np.zeros(0, dtype=np.int64)
         self.vec = []
         with contextlib.suppress(BufferError, ValueError):
             self._mm.close()
@@ -76,10 +78,12 @@ class SharedStateView:
     0 before the first cycle.
     """
 
-    def __init__(self, describe: dict) -> None:
+    def __init__(self, describe: dict[str, int]) -> None:
         self._block = _Block("", int(describe["n"]), fd=int(describe["fd"]))
 
-    def read_into(self, q: np.ndarray, target: np.ndarray, index: np.ndarray) -> int:
+    def read_into(
+        self, q: npt.NDArray[np.float64], target: npt.NDArray[np.float64], index: npt.NDArray[np.integer[Any]]
+    ) -> int:
         b = self._block
         ints, vec = b.ints, b.vec
         while True:

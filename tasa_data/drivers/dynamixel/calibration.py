@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.drivers.dynamixel.protocol import RAD_PER_COUNT, DynamixelError
 from tasa_data.hand import HandProfile
@@ -53,7 +54,7 @@ class LeaderCalibration:
     residuals: tuple[float, ...] = ()
     offset_step: float = GELLO_OFFSET_STEP_RAD
     created_at: str = ""
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.offsets)
@@ -82,47 +83,47 @@ class LeaderCalibration:
         return len(self.offsets)
 
     @property
-    def _gain(self) -> np.ndarray:
+    def _gain(self) -> npt.NDArray[np.float64]:
         return np.asarray(self.signs, dtype=np.float64) * np.asarray(self.scales, dtype=np.float64)
 
-    def to_follower(self, angles: np.ndarray) -> np.ndarray:
+    def to_follower(self, angles: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Follower joint angles (rad, not clipped) for leader angles (rad); works on (..., n_joints)."""
-        angles = np.asarray(angles, dtype=np.float64)
-        if angles.shape[-1:] != (self.n_joints,):
-            raise LeaderCalibrationError(f"expected {self.n_joints} leader angles, got shape {angles.shape}")
-        return self._gain * (angles - np.asarray(self.offsets, dtype=np.float64))
+        a = np.asarray(angles, dtype=np.float64)
+        if a.shape[-1:] != (self.n_joints,):
+            raise LeaderCalibrationError(f"expected {self.n_joints} leader angles, got shape {a.shape}")
+        return np.asarray(self._gain * (a - np.asarray(self.offsets, dtype=np.float64)), dtype=np.float64)
 
-    def follower_to_angles(self, q: np.ndarray) -> np.ndarray:
+    def follower_to_angles(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Leader angles (rad) that map to follower angles `q`: the inverse of `to_follower`."""
-        q = np.asarray(q, dtype=np.float64)
-        if q.shape[-1:] != (self.n_joints,):
-            raise LeaderCalibrationError(f"expected {self.n_joints} follower angles, got shape {q.shape}")
-        return q / self._gain + np.asarray(self.offsets, dtype=np.float64)
+        qa = np.asarray(q, dtype=np.float64)
+        if qa.shape[-1:] != (self.n_joints,):
+            raise LeaderCalibrationError(f"expected {self.n_joints} follower angles, got shape {qa.shape}")
+        return np.asarray(qa / self._gain + np.asarray(self.offsets, dtype=np.float64), dtype=np.float64)
 
-    def follower_to_counts(self, q: np.ndarray) -> np.ndarray:
+    def follower_to_counts(self, q: npt.ArrayLike) -> npt.NDArray[np.int64]:
         """Leader Present Position counts (int64) that map to follower angles `q` (what a simulated operator sends)."""
         return np.rint(self.follower_to_angles(q) / RAD_PER_COUNT).astype(np.int64)
 
-    def resolve_turns(self, angles: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    def resolve_turns(self, angles: npt.ArrayLike, limits: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Whole leader turns (rad, multiples of 2 pi) that bring each mapped angle nearest its limits' centre.
 
         A servo's count restarts within one turn at power-up, so a joint whose range crosses the turn
         boundary comes back a turn away; the follower's range spans less than a turn, which makes the
         choice unique. Added to the leader angles before mapping.
         """
-        angles = np.asarray(angles, dtype=np.float64)
+        a = np.asarray(angles, dtype=np.float64)
         centre = np.asarray(limits, dtype=np.float64).mean(axis=1)
         target_leader = centre / self._gain + np.asarray(self.offsets, dtype=np.float64)
-        return 2.0 * math.pi * np.rint((target_leader - angles) / (2.0 * math.pi))
+        return np.asarray(2.0 * math.pi * np.rint((target_leader - a) / (2.0 * math.pi)), dtype=np.float64)
 
     # ----- files -----
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["format"] = CALIBRATION_FORMAT
         return d
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "calibration") -> LeaderCalibration:
+    def from_dict(cls, d: dict[str, Any], source: str = "calibration") -> LeaderCalibration:
         d = dict(d)
         d.pop("format", None)
         known = {f for f in cls.__dataclass_fields__}
@@ -144,7 +145,7 @@ class LeaderCalibration:
             raise LeaderCalibrationError(f"{source}: bad value ({e}): re-run tasa-calibrate") from None
         return cls(**d)
 
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the calibration as JSON, atomically (a crash never leaves half a file)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -162,7 +163,7 @@ class LeaderCalibration:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, profile: HandProfile | None = None) -> LeaderCalibration:
+    def load(cls, path: str | os.PathLike[str], profile: HandProfile | None = None) -> LeaderCalibration:
         """Read a calibration file; with a profile, check it was made for the same joints."""
         path = Path(path)
         try:
@@ -189,10 +190,10 @@ class LeaderCalibration:
 
 
 def calibrate(
-    angles: np.ndarray,
-    pose: np.ndarray,
-    signs: np.ndarray | None = None,
-    scales: np.ndarray | None = None,
+    angles: npt.ArrayLike,
+    pose: npt.ArrayLike,
+    signs: npt.ArrayLike | None = None,
+    scales: npt.ArrayLike | None = None,
     offset_step: float = GELLO_OFFSET_STEP_RAD,
     servo_ids: tuple[int, ...] = (),
     joint_names: tuple[str, ...] = (),
@@ -202,40 +203,38 @@ def calibrate(
     Each offset is the multiple of `offset_step` (pi/2 as GELLO; 0 for an exact offset) that brings
     `sign * scale * (angle - offset)` closest to the pose angle; the residual left is reported.
     """
-    angles = np.asarray(angles, dtype=np.float64)
-    pose = np.asarray(pose, dtype=np.float64)
-    n = angles.shape[0]
-    if angles.shape != (n,) or pose.shape != (n,):
-        raise LeaderCalibrationError(f"calibration needs one angle per joint: angles {angles.shape}, pose {pose.shape}")
-    signs = np.ones(n) if signs is None else np.asarray(signs, dtype=np.float64)
-    scales = np.ones(n) if scales is None else np.asarray(scales, dtype=np.float64)
-    if signs.shape != (n,) or scales.shape != (n,):
-        raise LeaderCalibrationError(
-            f"calibration for {n} joints got {signs.shape[0]} signs and {scales.shape[0]} scales"
-        )
-    if not np.all(np.isfinite(angles)) or not np.all(np.isfinite(pose)):
+    a = np.asarray(angles, dtype=np.float64)
+    p = np.asarray(pose, dtype=np.float64)
+    n = a.shape[0]
+    if a.shape != (n,) or p.shape != (n,):
+        raise LeaderCalibrationError(f"calibration needs one angle per joint: angles {a.shape}, pose {p.shape}")
+    sg = np.ones(n) if signs is None else np.asarray(signs, dtype=np.float64)
+    sc = np.ones(n) if scales is None else np.asarray(scales, dtype=np.float64)
+    if sg.shape != (n,) or sc.shape != (n,):
+        raise LeaderCalibrationError(f"calibration for {n} joints got {sg.shape[0]} signs and {sc.shape[0]} scales")
+    if not np.all(np.isfinite(a)) or not np.all(np.isfinite(p)):
         raise LeaderCalibrationError("calibration angles and pose must be finite")
-    exact = angles - pose / (signs * scales)
+    exact = a - p / (sg * sc)
     if offset_step > 0:
         offsets = offset_step * np.rint(exact / offset_step)
     else:
         offsets = exact
-    residuals = signs * scales * (angles - offsets) - pose
+    residuals = sg * sc * (a - offsets) - p
     return LeaderCalibration(
         id=uuid.uuid4().hex[:12],
-        signs=tuple(float(s) for s in signs),
+        signs=tuple(float(s) for s in sg),
         offsets=tuple(float(o) for o in offsets),
-        scales=tuple(float(s) for s in scales),
+        scales=tuple(float(s) for s in sc),
         servo_ids=tuple(int(i) for i in servo_ids),
         joint_names=tuple(joint_names),
-        pose=tuple(float(p) for p in pose),
+        pose=tuple(float(x) for x in p),
         residuals=tuple(float(r) for r in residuals),
         offset_step=float(offset_step),
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
 
 
-def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -> np.ndarray:
+def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -> npt.NDArray[np.float64]:
     """Mean leader angles (rad) over `seconds` of distinct samples (at least one), e.g. at the calibration pose.
 
     `leader` is a connected DynamixelLeader (anything with check(), latest() and health()); raises
@@ -243,7 +242,7 @@ def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -
     """
     deadline = time.monotonic() + max(seconds, 0.0)
     give_up = deadline + timeout_s
-    seen: dict[int, np.ndarray] = {}
+    seen: dict[int, npt.NDArray[np.float64]] = {}
     while True:
         leader.check()
         s = leader.latest()
@@ -251,7 +250,7 @@ def average_leader_angles(leader: Any, seconds: float, timeout_s: float = 5.0) -
             seen[s.seq] = s.angles
         now = time.monotonic()
         if seen and now >= deadline:
-            return np.mean(np.stack(list(seen.values())), axis=0)
+            return np.asarray(np.mean(np.stack(list(seen.values())), axis=0), dtype=np.float64)
         if now > give_up:
             raise LeaderCalibrationError(f"no reading from the leader within {timeout_s:g} s: {leader.health()}")
         time.sleep(0.005)

@@ -15,8 +15,10 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.cli import CliError, run_main
 from tasa_data.drivers.dynamixel.calibration import (
@@ -28,6 +30,9 @@ from tasa_data.drivers.dynamixel.calibration import (
 from tasa_data.drivers.dynamixel.driver import DynamixelLeader, DynamixelLeaderConfig
 from tasa_data.drivers.errors import DriverError
 from tasa_data.hand import HandProfile, get_profile
+
+if TYPE_CHECKING:
+    from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
 PROG = "tasa-calibrate"
 # A residual this large (deg) after the right-angle offsets means a wrong pose or a misassembled horn.
@@ -65,7 +70,7 @@ class CalibrateConfig:
     log_level: str = "INFO"
 
 
-def _per_joint(values: list[float] | None, n: int, name: str, default: float) -> np.ndarray:
+def _per_joint(values: list[float] | None, n: int, name: str, default: float) -> npt.NDArray[np.float64]:
     if values is None:
         return np.full(n, default)
     if len(values) != n:
@@ -73,7 +78,9 @@ def _per_joint(values: list[float] | None, n: int, name: str, default: float) ->
     return np.asarray(values, dtype=np.float64)
 
 
-def _fake_leader(cfg: CalibrateConfig, profile: HandProfile, pose: np.ndarray, signs: np.ndarray):
+def _fake_leader(
+    cfg: CalibrateConfig, profile: HandProfile, pose: npt.NDArray[np.float64], signs: npt.NDArray[np.float64]
+) -> tuple[FakeDynamixelChain, LeaderCalibration]:
     """A fake chain whose leader was assembled with random right-angle offsets and whole turns, held in `pose`."""
     from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
@@ -91,26 +98,28 @@ def _fake_leader(cfg: CalibrateConfig, profile: HandProfile, pose: np.ndarray, s
     return chain, hidden
 
 
-def _wiggle(chain, hidden: LeaderCalibration, pose: np.ndarray, profile: HandProfile) -> None:
+def _wiggle(
+    chain: FakeDynamixelChain, hidden: LeaderCalibration, pose: npt.NDArray[np.float64], profile: HandProfile
+) -> None:
     """After calibration, move the fake leader slowly about the pose so the verification shows motion."""
     t0 = time.monotonic()
     amp = 0.25 * (profile.joint_limits[:, 1] - profile.joint_limits[:, 0])
 
     def source(t: float) -> list[int]:
         q = profile.clip_to_limits(pose + amp * math.sin(2.0 * math.pi * 0.5 * (t - t0)))
-        return hidden.follower_to_counts(q).tolist()
+        return [int(c) for c in hidden.follower_to_counts(q)]
 
     chain.set_position_source(source)
 
 
-def _leader_angles(leader: DynamixelLeader, seconds: float) -> np.ndarray:
+def _leader_angles(leader: DynamixelLeader, seconds: float) -> npt.NDArray[np.float64]:
     try:
         return average_leader_angles(leader, seconds)
     except LeaderCalibrationError as e:
         raise CliError(str(e)) from None
 
 
-def _fmt(values_rad: np.ndarray) -> str:
+def _fmt(values_rad: npt.NDArray[np.float64]) -> str:
     return " ".join(f"{v:8.1f}" for v in np.rad2deg(values_rad))
 
 
@@ -131,7 +140,8 @@ def run(cfg: CalibrateConfig) -> int:
         raise CliError(f"--offset_step_deg={cfg.offset_step_deg} must be >= 0")
 
     leader_cfg = replace(cfg.leader, calibration_path=None)
-    chain = hidden = None
+    chain: FakeDynamixelChain | None = None
+    hidden: LeaderCalibration | None = None
     serial = None
     if cfg.fake:
         chain, hidden = _fake_leader(cfg, profile, pose, signs)
@@ -172,7 +182,7 @@ def run(cfg: CalibrateConfig) -> int:
         if cfg.verify_s <= 0:
             return 0
         leader.set_calibration(cal)
-        if chain is not None:
+        if chain is not None and hidden is not None:
             _wiggle(chain, hidden, pose, profile)
         print(f"Live follower targets (deg) for {cfg.verify_s:g} s; move the leader, Ctrl-C stops:")
         print(f"  {header}")

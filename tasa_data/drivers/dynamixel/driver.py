@@ -19,40 +19,49 @@ right after it is published (e.g. to copy it into shared memory for a tick proce
 raises is counted (`health()["listener_errors"]`, first message in `health()["listener_error"]`,
 logged once) and never stops the reader.
 
-Transport seam: any object with pyserial's `read`, `write`, `in_waiting`, `reset_input_buffer` and
-`close` (`serial=`), injected into the SDK's PortHandler; a real `serial.Serial` on `config.port`
-otherwise. Facts: ../shared/reference/hardware.md section 2.
+Transport seam (`port.py`): any pyserial-like object (`serial=`, see `SerialLike`) injected into the SDK's
+PortHandler; a real `serial.Serial` on `config.port` otherwise. The config and the typed errors are in
+`config.py`. Facts: ../shared/reference/hardware.md section 2.
 """
 
 from __future__ import annotations
 
 import logging
-import math
-import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
-import serial as pyserial
-from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler, PortHandler
+import numpy.typing as npt
+from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler
 
 from tasa_data.drivers.dynamixel import protocol as dxp
 from tasa_data.drivers.dynamixel.calibration import LeaderCalibration, LeaderCalibrationError, calibrate
+from tasa_data.drivers.dynamixel.config import (
+    DynamixelConfigError,
+    DynamixelLeaderConfig,
+    LeaderDisconnectedError,
+    LeaderNotFoundError,
+    LeaderReadError,
+)
+from tasa_data.drivers.dynamixel.port import (
+    IO_ERRORS,
+    SDK_LATENCY_TIMER_MS,
+    LeaderPortHandler,
+    SerialLike,
+    check_serial,
+    latency_allowance,
+    read_latency_timer,
+)
 from tasa_data.drivers.dynamixel.protocol import DynamixelError
-from tasa_data.drivers.errors import DeviceNotFoundError, DriverConfigError, StreamStaleError
 from tasa_data.drivers.listeners import Listeners
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
-try:  # pyserial's reset_input_buffer raises termios.error (not an OSError) on a vanished tty
-    from termios import error as _TermiosError  # noqa: N812
-except ImportError:  # pragma: no cover - not POSIX
-    _TermiosError = OSError
-
 __all__ = [
+    "FAILURE_KINDS",
+    "SDK_LATENCY_TIMER_MS",
     "DynamixelConfigError",
     "DynamixelError",
     "DynamixelLeader",
@@ -63,190 +72,69 @@ __all__ = [
     "LeaderNotFoundError",
     "LeaderReadError",
     "LeaderSample",
+    "SerialLike",
     "calibrate",
+    "read_latency_timer",
 ]
 
 log = logging.getLogger(__name__)
 
 PROTOCOL_VERSION = 2.0
-# The SDK's own allowance for the USB latency timer (its LATENCY_TIMER constant, ms).
-SDK_LATENCY_TIMER_MS = 16.0
-_IO_ERRORS = (OSError, _TermiosError)  # serial.SerialException is an OSError
+# A numpy scalar, so counts * it is typed float64 (as fast as the Python float).
+_RAD_PER_COUNT = np.float64(dxp.RAD_PER_COUNT)
 _INT32_HALF = 1 << 31
 _INT32_SPAN = 1 << 32
-_RESULT_KINDS = {-3001: "timeout", -3002: "corrupt", -1000: "port_busy", -1001: "tx_fail", -1002: "rx_fail"}
+# dynamixel-sdk's COMM_* results, by the name health()["failures_by_kind"] counts them under.
+_RESULT_KINDS = {
+    -3001: "timeout",  # COMM_RX_TIMEOUT: no status packet (a missing or silent servo)
+    -3002: "corrupt",  # COMM_RX_CORRUPT: a status packet with a bad CRC or cut short
+    -1000: "port_busy",  # COMM_PORT_BUSY
+    -1001: "tx_fail",  # COMM_TX_FAIL: the serial object wrote fewer bytes than asked
+    -1002: "rx_fail",  # COMM_RX_FAIL
+    -2000: "tx_error",  # COMM_TX_ERROR: an instruction packet the SDK could not build
+    -3000: "rx_waiting",  # COMM_RX_WAITING
+    -9000: "not_available",  # COMM_NOT_AVAILABLE
+}
+# Every kind a failed read is counted under: the SDK's results, a reply whose data has the wrong length
+# ("bad_data"), and any result code the SDK adds later ("other").
+FAILURE_KINDS: tuple[str, ...] = (*_RESULT_KINDS.values(), "bad_data", "other")
 
+# What closing a port may raise: I/O errors, or AttributeError from an SDK port whose serial never opened.
+_CLOSE_ERRORS: tuple[type[Exception], ...] = (*IO_ERRORS, AttributeError)
 
-class DynamixelConfigError(DynamixelError, DriverConfigError):
-    """A leader configuration value is wrong (raised before any device is touched)."""
-
-
-class LeaderNotFoundError(DynamixelError, DeviceNotFoundError):
-    """The serial port is missing, or servos did not answer a ping at connect."""
-
-
-class LeaderDisconnectedError(DynamixelError):
-    """The serial port failed at the I/O level mid-run (a pulled USB cable, a U2D2 reset)."""
-
-
-class LeaderReadError(DynamixelError, StreamStaleError):
-    """Too many sync reads failed in a row; `failing_ids` names the servos to check."""
-
-    def __init__(self, message: str, port: str = "", failing_ids: tuple[int, ...] = ()) -> None:
-        super().__init__(message)
-        self.port = port
-        self.failing_ids = failing_ids
-
-
-@dataclass
-class DynamixelLeaderConfig:
-    """How to reach the leader and how fast to read it (validated at construction)."""
-
-    # Serial port of the U2D2 (e.g. /dev/ttyUSB0, or a stable /dev/serial/by-id/... path).
-    port: str = "/dev/ttyUSB0"
-    # Bus rate the servos are set to (bit/s, Dynamixel table up to 4 Mbit/s; factory default 57600).
-    baudrate: int = 57600
-    # Servo IDs in profile joint order (index j0..j3, thumb j0..j3 by default); empty = 1..n_joints.
-    ids: tuple[int, ...] = ()
-    # Sync reads per second; 0 reads as fast as the bus allows.
-    read_hz: float = 200.0
-    # Calibration JSON from tasa-calibrate; None leaves follower_targets() at None until one is set.
-    calibration_path: str | None = None
-    # Failed reads in a row that stop the reader with LeaderReadError.
-    max_consecutive_failures: int = 10
-    # ...or this long without a good read (s) once reads fail: bounds detection time at any rate.
-    max_stale_s: float = 1.0
-    # The SDK's packet timeout allows 2 x this (ms) for the USB latency timer; None reads the FTDI
-    # latency timer from sysfs for a real port (16 ms if unreadable, the SDK's value) and uses 16 for an
-    # injected serial object. Set the FTDI timer to 1 ms and this to 1 for fast reads.
-    latency_timer_ms: float | None = None
-    # Serial read timeout (s): the reader waits in the kernel instead of spinning on the GIL.
-    serial_read_timeout_s: float = 0.001
-    # Return Delay Time written to every servo at connect (x 2 us; 0 for speed; None leaves it).
-    return_delay_time: int | None = 0
-    # Write this baud rate into every servo at connect (then reopen at it); None never changes it.
-    change_baudrate_to: int | None = None
-    # Tries per servo transaction at connect (ping, configure) before it counts as failed.
-    connect_retries: int = 3
-    # Resolve whole leader turns at the first sample so mapped angles land in the follower's range.
-    resolve_turns: bool = True
-
-    def __post_init__(self) -> None:
-        def bad(msg: str) -> DynamixelConfigError:
-            return DynamixelConfigError(f"Dynamixel leader config: {msg}")
-
-        for name in ("baudrate", "change_baudrate_to"):
-            value = getattr(self, name)
-            if value is not None and value not in dxp.BAUD_RATES:
-                raise bad(f"{name}={value} is not a Dynamixel baud rate; choose one of {list(dxp.BAUD_RATES)}")
-        self.ids = tuple(int(i) for i in self.ids)
-        if len(set(self.ids)) != len(self.ids):
-            dup = sorted({i for i in self.ids if self.ids.count(i) > 1})
-            raise bad(f"ids {list(self.ids)} list ID {dup} more than once: one servo per joint")
-        if any(not 0 <= i <= dxp.MAX_ID for i in self.ids):
-            raise bad(f"ids {list(self.ids)} must be servo IDs 0..{dxp.MAX_ID}")
-        if not math.isfinite(self.read_hz) or self.read_hz < 0:
-            raise bad(f"read_hz={self.read_hz} must be >= 0 (0 = as fast as possible)")
-        if self.max_consecutive_failures < 1:
-            raise bad(f"max_consecutive_failures={self.max_consecutive_failures} must be >= 1")
-        if not self.max_stale_s > 0:
-            raise bad(f"max_stale_s={self.max_stale_s} must be > 0")
-        if self.latency_timer_ms is not None and not 0 < self.latency_timer_ms <= 255:
-            raise bad(f"latency_timer_ms={self.latency_timer_ms} must be in (0, 255] ms")
-        if not 0 <= self.serial_read_timeout_s <= 0.1:
-            raise bad(f"serial_read_timeout_s={self.serial_read_timeout_s} must be in [0, 0.1] s")
-        if self.return_delay_time is not None and not 0 <= self.return_delay_time <= 254:
-            raise bad(f"return_delay_time={self.return_delay_time} must be 0..254 (x 2 us)")
-        if self.connect_retries < 1:
-            raise bad(f"connect_retries={self.connect_retries} must be >= 1")
-
-    def resolved_ids(self, profile: HandProfile) -> tuple[int, ...]:
-        """Servo IDs in profile order, checked against the profile's joint count."""
-        ids = self.ids or tuple(range(1, profile.n_joints + 1))
-        if len(ids) != profile.n_joints:
-            raise DynamixelConfigError(
-                f"Dynamixel leader config: {len(ids)} ids {list(ids)} for {profile.n_joints} joints "
-                f"{list(profile.joint_names)}: give one servo ID per joint, in that order"
-            )
-        return ids
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
 class LeaderSample:
     """One complete sync read of the leader: every joint from the same read."""
 
-    angles: np.ndarray  # float64 (n_joints,): leader joint angles, rad (counts * 2 pi / 4096)
-    counts: np.ndarray  # int64 (n_joints,): Present Position, multi-turn, unwrapped past int32
+    angles: npt.NDArray[np.float64]  # (n_joints,): leader joint angles, rad (counts * 2 pi / 4096)
+    counts: npt.NDArray[np.int64]  # (n_joints,): Present Position, multi-turn, unwrapped past int32
     timestamp_ns: int  # time.monotonic_ns() at the middle of the read
     seq: int  # 1, 2, ... per good read since connect
-
-
-def read_latency_timer(port: str) -> int | None:
-    """The FTDI latency timer (ms) of a USB serial port from sysfs, or None where it cannot be read."""
-    try:
-        name = Path(os.path.realpath(port)).name
-        return int(Path(f"/sys/bus/usb-serial/devices/{name}/latency_timer").read_text().strip())
-    except (OSError, ValueError):
-        return None
-
-
-class _LeaderPortHandler(PortHandler):
-    """The SDK's PortHandler with the transport seam, a configurable latency allowance and stale-byte flushing."""
-
-    def __init__(self, port_name: str, injected: Any, latency_ms: float, read_timeout_s: float) -> None:
-        super().__init__(port_name)
-        self._injected = injected
-        self._latency_ms = latency_ms
-        self._read_timeout_s = read_timeout_s
-
-    def setupPort(self, cflag_baud: int) -> bool:  # noqa: N802 - the SDK's name
-        if self.is_open:
-            self.closePort()
-        if self._injected is None:
-            self.ser = pyserial.Serial(
-                port=self.port_name, baudrate=self.baudrate, bytesize=pyserial.EIGHTBITS, timeout=self._read_timeout_s
-            )
-        else:
-            ser = self._injected
-            if not getattr(ser, "is_open", True) and hasattr(ser, "open"):
-                ser.open()
-            for name, value in (("baudrate", self.baudrate), ("timeout", self._read_timeout_s)):
-                try:
-                    setattr(ser, name, value)
-                except (AttributeError, TypeError, ValueError):
-                    pass  # a minimal transport without these knobs is fine
-            self.ser = ser
-        self.is_open = True
-        self.ser.reset_input_buffer()
-        self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
-        return True
-
-    def clearPort(self) -> None:  # noqa: N802 - the SDK's name
-        # Called before every instruction: drop late replies of an earlier failed read, so they are never
-        # taken for this read's (the SDK's own clearPort only flushes output).
-        self.ser.reset_input_buffer()
-
-    def setPacketTimeout(self, packet_length: int) -> None:  # noqa: N802 - the SDK's name
-        self.packet_start_time = self.getCurrentTime()
-        self.packet_timeout = (self.tx_time_per_byte * packet_length) + (self._latency_ms * 2.0) + 2.0
 
 
 class DynamixelLeader:
     """The leader arm: connect, read in the background, map to follower targets; see the module docstring."""
 
     def __init__(
-        self, config: DynamixelLeaderConfig, serial: Any = None, profile: HandProfile = DEFAULT_PROFILE
+        self, config: DynamixelLeaderConfig, serial: SerialLike | None = None, profile: HandProfile = DEFAULT_PROFILE
     ) -> None:
         self.config = config
         self.profile = profile
         self.ids = config.resolved_ids(profile)
+        if serial is not None:
+            check_serial(serial)
         self._serial = serial
         self._calibration: LeaderCalibration | None = None
         if config.calibration_path:
             self.set_calibration(LeaderCalibration.load(config.calibration_path, profile))
-        self._port: _LeaderPortHandler | None = None
+        self._port: LeaderPortHandler | None = None
         self._ph = PacketHandler(PROTOCOL_VERSION)
         self._gsr: GroupSyncRead | None = None
+        # The latency allowance (ms) the SDK's packet timeout uses, and where it came from (see port.py).
+        self.latency_timer_ms, self.latency_source = latency_allowance(config, injected=serial is not None)
         self._io_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -259,8 +147,8 @@ class DynamixelLeader:
     # ----- lifecycle -----
     def _reset_state(self) -> None:
         self._sample: LeaderSample | None = None
-        self._targets: tuple[int, str, tuple[np.ndarray, int]] | None = None
-        self._turns: np.ndarray | None = None
+        self._targets: tuple[int, str, tuple[npt.NDArray[np.float64], int]] | None = None
+        self._turns: npt.NDArray[np.float64] | None = None
         self._prev_raw: list[int] | None = None
         self._wraps: list[int] = [0] * len(self.ids)  # whole int32 wrap-arounds seen per servo, x 2**32
         self._error: DynamixelError | None = None
@@ -268,7 +156,7 @@ class DynamixelLeader:
         self._failures = 0
         self._consecutive = 0
         self._failures_by_id = dict.fromkeys(self.ids, 0)
-        self._failures_by_kind: dict[str, int] = {}
+        self._failures_by_kind = dict.fromkeys(FAILURE_KINDS, 0)
         self._streak_ids: set[int] = set()
         self._last_good_s = time.monotonic()
         self._window_start = time.monotonic()
@@ -293,24 +181,26 @@ class DynamixelLeader:
             return
         self._reset_state()
         self._baudrate = self.config.baudrate
-        latency = self.config.latency_timer_ms
-        if latency is None:
-            latency = SDK_LATENCY_TIMER_MS
-            if self._serial is None:
-                measured = read_latency_timer(self.config.port)
-                if measured is not None:
-                    latency = float(measured)
-                    if measured > 1:
-                        log.warning(
-                            "USB latency timer of %s is %d ms: reads will be slow; set it to 1 ms (docs/hardware.md)",
-                            self.config.port,
-                            measured,
-                        )
-        port = _LeaderPortHandler(self.config.port, self._serial, latency, self.config.serial_read_timeout_s)
+        if self._serial is None:
+            # Read the FTDI timer at each connect: it resets to 16 ms when the U2D2 is replugged.
+            self.latency_timer_ms, self.latency_source = latency_allowance(self.config, injected=False)
+            if self.latency_source != "config" and self.latency_timer_ms > 1:
+                log.log(
+                    logging.WARNING if self.latency_source == "sysfs" else logging.INFO,
+                    "USB latency timer of %s is %g ms (%s): reads will be slow and each missing reply costs %g ms; "
+                    "set it to 1 ms (docs/hardware.md)",
+                    self.config.port,
+                    self.latency_timer_ms,
+                    "from sysfs" if self.latency_source == "sysfs" else "assumed: the FTDI default, sysfs unreadable",
+                    2 * self.latency_timer_ms + 2,
+                )
+        port = LeaderPortHandler(
+            self.config.port, self._serial, self.latency_timer_ms, self.config.serial_read_timeout_s
+        )
         port.baudrate = self._baudrate  # the rate openPort() opens at
         try:
             port.openPort()
-        except _IO_ERRORS as e:
+        except IO_ERRORS as e:
             raise LeaderNotFoundError(
                 f"cannot open the U2D2 serial port {self.port_name} ({e}): check the USB cable and the port name "
                 "(ls /dev/serial/by-id/), and that no other program holds it"
@@ -354,7 +244,7 @@ class DynamixelLeader:
         if port is not None:
             try:
                 port.closePort()
-            except (*_IO_ERRORS, AttributeError):
+            except _CLOSE_ERRORS:
                 pass  # an unplugged port may fail to close; it is gone either way
 
     def __enter__(self) -> DynamixelLeader:
@@ -365,15 +255,15 @@ class DynamixelLeader:
         self.disconnect()
 
     # ----- connect-time transactions -----
-    def _io(self, fn, *args):
-        """One SDK transaction under the I/O lock; I/O-level failures become LeaderDisconnectedError."""
+    def _io(self, fn: Callable[..., _T], *args: object) -> _T:
+        """One SDK transaction `fn(port, *args)` under the I/O lock; I/O failures become LeaderDisconnectedError."""
         port = self._port
         if port is None:
             raise DynamixelError(f"{self._where()} is not connected: call connect() first")
         with self._io_lock:
             try:
                 return fn(port, *args)
-            except _IO_ERRORS as e:
+            except IO_ERRORS as e:
                 port.is_using = False
                 raise LeaderDisconnectedError(
                     f"{self._where()}: serial I/O failed ({e}): check the U2D2's USB cable and power; "
@@ -411,6 +301,7 @@ class DynamixelLeader:
             )
 
     def _write1(self, dxl_id: int, address: int, value: int, what: str) -> None:
+        result, error = COMM_SUCCESS, 0
         for _ in range(self.config.connect_retries):
             result, error = self._io(self._ph.write1ByteTxRx, dxl_id, address, value)
             if result == COMM_SUCCESS and not error:
@@ -424,6 +315,7 @@ class DynamixelLeader:
             # A passive leader: torque off (which also unlocks the EEPROM for the return delay below).
             self._write1(dxl_id, dxp.ADDR_TORQUE_ENABLE, 0, "Torque Enable")
             if self.config.return_delay_time is not None:
+                value, result, error = None, COMM_SUCCESS, 0
                 for _ in range(self.config.connect_retries):
                     value, result, error = self._io(self._ph.read1ByteTxRx, dxl_id, dxp.ADDR_RETURN_DELAY_TIME)
                     if result == COMM_SUCCESS:
@@ -440,14 +332,14 @@ class DynamixelLeader:
         log.warning(
             "%s: servos %s set to %d baud; use --baudrate=%d from now on", self._where(), self.ids, baudrate, baudrate
         )
-        self._io(lambda port: port.setBaudRate(baudrate))
+        self._io(LeaderPortHandler.setBaudRate, baudrate)
         self._baudrate = baudrate
         self._ping_all()
 
     # ----- reading -----
-    def _decode(self) -> list[int] | None:
+    def _decode(self, gsr: GroupSyncRead) -> list[int] | None:
         """Present Position of every servo (signed 32-bit), or None if a reply's data has the wrong length."""
-        data = self._gsr.data_dict
+        data = gsr.data_dict
         out = []
         for dxl_id in self.ids:
             d = data.get(dxl_id)
@@ -456,9 +348,9 @@ class DynamixelLeader:
             out.append(int.from_bytes(bytes(d), "little", signed=True))
         return out
 
-    def _failing_id(self) -> int | None:
+    def _failing_id(self, gsr: GroupSyncRead) -> int | None:
         # GroupSyncRead stops at the first servo whose reply failed and leaves its data empty.
-        data = self._gsr.data_dict
+        data = gsr.data_dict
         for dxl_id in self.ids:
             d = data.get(dxl_id)
             if d is None or len(d) != dxp.LEN_PRESENT_POSITION:
@@ -467,14 +359,17 @@ class DynamixelLeader:
 
     def _step(self) -> LeaderSample | None:
         """One sync read: publish a new sample, or count the failure (raising once it is fatal)."""
+        gsr = self._gsr
+        if gsr is None:
+            raise DynamixelError(f"{self._where()} is not connected: call connect() first")
         t0 = time.monotonic_ns()
-        result = self._io(lambda _port: self._gsr.txRxPacket())
+        result = self._io(_sync_read, gsr)
         t1 = time.monotonic_ns()
-        raw = self._decode() if result == COMM_SUCCESS else None
+        raw = self._decode(gsr) if result == COMM_SUCCESS else None
         now_s = t1 * 1e-9
         if raw is None:
-            kind = _RESULT_KINDS.get(result, "bad_data" if result == COMM_SUCCESS else f"result_{result}")
-            self._count_failure(kind, self._failing_id())
+            kind = "bad_data" if result == COMM_SUCCESS else _RESULT_KINDS.get(result, "other")
+            self._count_failure(kind, self._failing_id(gsr))
             self._tick_rate(now_s)
             if self._consecutive >= self.config.max_consecutive_failures or (
                 time.monotonic() - self._last_good_s > self.config.max_stale_s
@@ -492,7 +387,7 @@ class DynamixelLeader:
         if any(self._wraps):
             raw = [r + w for r, w in zip(raw, self._wraps)]
         counts = np.array(raw, dtype=np.int64)
-        angles = counts * dxp.RAD_PER_COUNT
+        angles = counts * _RAD_PER_COUNT
         counts.setflags(write=False)
         angles.setflags(write=False)
         self._reads += 1
@@ -510,7 +405,7 @@ class DynamixelLeader:
     def _count_failure(self, kind: str, dxl_id: int | None) -> None:
         self._failures += 1
         self._consecutive += 1
-        self._failures_by_kind[kind] = self._failures_by_kind.get(kind, 0) + 1
+        self._failures_by_kind[kind] += 1
         if dxl_id is not None:
             self._failures_by_id[dxl_id] += 1
             self._streak_ids.add(dxl_id)
@@ -522,7 +417,7 @@ class DynamixelLeader:
             self._window_start, self._window_reads = now_s, 0
 
     def _read_error(self) -> LeaderReadError:
-        kinds = ", ".join(f"{k} {n}" for k, n in sorted(self._failures_by_kind.items()))
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(self._failures_by_kind.items()) if n)
         # Ask each servo directly which ones are gone: the sync read only names the first failing one.
         silent = [i for i in self.ids if self.ping(i, retries=2) is None]
         failing = tuple(silent or sorted(self._streak_ids))
@@ -619,7 +514,7 @@ class DynamixelLeader:
         self._turns = None
         self._targets = None
 
-    def follower_targets(self) -> tuple[np.ndarray, int] | None:
+    def follower_targets(self) -> tuple[npt.NDArray[np.float64], int] | None:
         """(follower joint targets (n_joints) rad, clipped to the profile's limits; sample timestamp_ns), or None.
 
         None until a calibration is set and a sample exists.
@@ -644,7 +539,7 @@ class DynamixelLeader:
         self._targets = (sample.seq, cal.id, out)
         return out
 
-    def health(self) -> dict:
+    def health(self) -> dict[str, Any]:
         """A snapshot of the reader's figures (rate, sample age, counters, the fatal error if any)."""
         now_s = time.monotonic()
         sample = self._sample
@@ -652,6 +547,7 @@ class DynamixelLeader:
         return {
             "port": self.port_name,
             "baudrate": self._baudrate,
+            "latency_timer_ms": self.latency_timer_ms,
             "connected": self.connected,
             # a fatal error means the reader is done even while its thread is still unwinding
             "reading": self._error is None and self._thread is not None and self._thread.is_alive(),
@@ -668,3 +564,9 @@ class DynamixelLeader:
             "error": None if self._error is None else str(self._error),
             **self._listeners.health(),
         }
+
+
+def _sync_read(port: LeaderPortHandler, gsr: GroupSyncRead) -> int:
+    """One GroupSyncRead transaction (for `DynamixelLeader._io`): the SDK's COMM_* result."""
+    result: int = gsr.txRxPacket()
+    return result

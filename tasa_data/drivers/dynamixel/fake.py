@@ -275,10 +275,10 @@ class FakeDynamixelChain:
             self._count("sync_read")
             address, length = int.from_bytes(p[0:2], "little"), int.from_bytes(p[2:4], "little")
             for dxl_id in p[4:]:
-                s = self._servos.get(dxl_id)
-                if s is not None and self._hears(s):
-                    err, data = s.read(address, length)
-                    out.append((s, dxp.build_status(s.id, err, data)))
+                member = self._servos.get(dxl_id)
+                if member is not None and self._hears(member):
+                    err, data = member.read(address, length)
+                    out.append((member, dxp.build_status(member.id, err, data)))
         elif pkt.instruction == dxp.INST_SYNC_WRITE:
             if not broadcast or len(p) < 5:
                 return []
@@ -288,9 +288,9 @@ class FakeDynamixelChain:
                 return []
             self._count("sync_write")
             for k in range(0, len(block), 1 + length):
-                s = self._servos.get(block[k])
-                if s is not None and self._hears(s):
-                    self._write(s, address, block[k + 1 : k + 1 + length])
+                member = self._servos.get(block[k])
+                if member is not None and self._hears(member):
+                    self._write(member, address, block[k + 1 : k + 1 + length])
         elif not broadcast:
             self._count("unknown")
             out.append((targets[0], dxp.build_status(targets[0].id, dxp.ERR_INSTRUCTION)))

@@ -2,6 +2,7 @@
 
 - `protocol.py`: the server's 1.7/1.8 JSON frames parsed into tactile arrays (the wire format);
 - `taxel_map.py`: which server sensor and taxels hold each fingertip of the hand profile;
+- `config.py`: `XelaConfig` (server URL, fingertip map, limits) and the typed errors the driver raises;
 - `driver.py`: `XelaStream`, the websocket client that keeps the latest baseline-subtracted sample;
 - `fake.py`: `FakeXelaServer`, a XELA server on loopback with fault injection;
 - `cli.py`: `tasa-xela`.
@@ -12,11 +13,11 @@ The driver modules never import the fake; the CLI and the rig's backend registry
 from tasa_data.drivers._lazy import lazy_exports
 
 _EXPORTS = {
-    "XelaConfig": "driver",
     "XelaStream": "driver",
     "TactileSample": "driver",
-    "XelaConnectionError": "driver",
-    "XelaBaselineError": "driver",
+    "XelaConfig": "config",
+    "XelaConnectionError": "config",
+    "XelaBaselineError": "config",
     "XelaError": "taxel_map",
     "XelaConfigError": "taxel_map",
     "FingertipMap": "taxel_map",

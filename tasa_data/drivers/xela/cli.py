@@ -18,8 +18,10 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.cli import CliError, run_main
 from tasa_data.drivers.xela.driver import XelaConfig, XelaConnectionError, XelaError, XelaStream
@@ -56,7 +58,9 @@ class XelaCheckConfig:
     log_level: str = "INFO"
 
 
-def demo_press_source(profile: HandProfile, start_s: float, period_s: float = 2.0) -> Callable[[float], np.ndarray]:
+def demo_press_source(
+    profile: HandProfile, start_s: float, period_s: float = 2.0
+) -> Callable[[float], npt.NDArray[np.float64]]:
     """A fake source whose press (+z on the middle taxel of one tip) moves to the next tip every period."""
     from tasa_data.drivers.xela.fake import resting_source
 
@@ -65,7 +69,7 @@ def demo_press_source(profile: HandProfile, start_s: float, period_s: float = 2.
     z = AXES.index("z")
     t0 = time.monotonic()
 
-    def source(t: float) -> np.ndarray:
+    def source(t: float) -> npt.NDArray[np.float64]:
         counts = rest(t)
         elapsed = t - t0 - start_s
         if elapsed >= 0:
@@ -76,7 +80,7 @@ def demo_press_source(profile: HandProfile, start_s: float, period_s: float = 2.
     return source
 
 
-def _bar(profile: HandProfile, delta_norm: np.ndarray, threshold: float) -> list[str]:
+def _bar(profile: HandProfile, delta_norm: npt.NDArray[np.floating[Any]], threshold: float) -> list[str]:
     """The tip's taxel layout, one character per taxel: '.' quiet, 'o' responding, '#' strongly."""
     lines, k = [], 0
     width = max(profile.taxel_rows)
@@ -116,9 +120,9 @@ def tips_report(stream: XelaStream, cfg: XelaCheckConfig) -> str:
     return "\n".join(out)
 
 
-def _health_line(h: dict) -> str:
+def _health_line(h: dict[str, Any]) -> str:
     age = "-" if h["age_s"] is None else f"{h['age_s'] * 1e3:.0f} ms"
-    rejected = ", ".join(f"{k} {v}" for k, v in h["rejected"].items()) or "0"
+    rejected = ", ".join(f"{k} {v}" for k, v in h["rejected"].items() if v) or "0"
     return (
         f"XELA {h['url']}  frames {h['frames_received']}  rate {h['rate_hz']:.1f} Hz  age {age}  "
         f"dropped {h['dropped']}  rejected {rejected}  reconnects {h['reconnects']}"
@@ -171,8 +175,8 @@ class _SensorScan:
 
     def __init__(self, cfg: XelaCheckConfig, url: str, fmap: FingertipMap) -> None:
         self.cfg, self.url, self.fmap = cfg, url, fmap
-        self.baseline: dict[str, np.ndarray] = {}
-        self.latest: dict[str, np.ndarray] = {}
+        self.baseline: dict[str, npt.NDArray[np.float32]] = {}
+        self.latest: dict[str, npt.NDArray[np.float32]] = {}
         self.frames = 0
         self.rejected = 0
 
@@ -239,13 +243,17 @@ def _run_scan(cfg: XelaCheckConfig, profile: HandProfile, url: str) -> int:
                     return
 
         print(f"capturing the baseline for {cfg.xela.baseline_s:g} s: keep the fingers free", file=sys.stderr)
-        sums: dict[str, list[np.ndarray]] = {}
+        sums: dict[str, list[npt.NDArray[np.float32]]] = {}
         end = time.monotonic() + cfg.xela.baseline_s
         while time.monotonic() < end:
             pump(min(end, time.monotonic() + 0.05))
             for key, values in scan.latest.items():
                 sums.setdefault(key, []).append(values)
-        scan.baseline = {k: np.mean(np.stack(v), axis=0) for k, v in sums.items() if len({a.shape for a in v}) == 1}
+        scan.baseline = {
+            k: np.asarray(np.mean(np.stack(v), axis=0), dtype=np.float32)
+            for k, v in sums.items()
+            if len({a.shape for a in v}) == 1
+        }
 
         def render() -> str:
             pump(time.monotonic() + cfg.refresh_s / 2)

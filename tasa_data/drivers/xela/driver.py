@@ -27,32 +27,25 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidURI, PayloadTooBig, WebSocketException
+import numpy.typing as npt
+from websockets.exceptions import ConnectionClosed, PayloadTooBig, WebSocketException
 from websockets.sync.client import ClientConnection, connect
-from websockets.uri import parse_uri
 
-from tasa_data.drivers.errors import DeviceNotFoundError
 from tasa_data.drivers.listeners import Listeners
-from tasa_data.drivers.xela.protocol import (
-    DEFAULT_DROPOUT_FRACTION,
-    DEFAULT_DROPOUT_LEVEL,
-    DEFAULT_MAX_MESSAGE_BYTES,
-    REJECT_REASONS,
-    XelaFrame,
-    XelaFrameError,
-    parse_frame,
-)
-from tasa_data.drivers.xela.taxel_map import (
-    PRESETS,
-    FingertipMap,
-    TipSource,
+from tasa_data.drivers.xela.config import (
+    CONNECTION_LIMIT_FACTOR,
+    XelaBaselineError,
+    XelaConfig,
     XelaConfigError,
+    XelaConnectionError,
     XelaError,
-    resolve_fingertip_map,
 )
+from tasa_data.drivers.xela.protocol import REJECT_REASONS, XelaFrame, XelaFrameError, parse_frame
+from tasa_data.drivers.xela.taxel_map import PRESETS, FingertipMap, TipSource
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
 __all__ = [
+    "CONNECTION_LIMIT_FACTOR",
     "PRESETS",
     "REJECT_REASONS",
     "FingertipMap",
@@ -77,71 +70,6 @@ _RATE_HISTORY = 4096
 _WARN_EVERY_S = 5.0
 
 
-class XelaConnectionError(XelaError, DeviceNotFoundError):
-    """The XELA server is not reachable or sends no usable frames."""
-
-
-class XelaBaselineError(XelaError):
-    """A baseline could not be captured or set (no frames, wrong shape)."""
-
-
-@dataclass
-class XelaConfig:
-    """How to reach XELA's server and how to read its frames for the hand profile's fingertips."""
-
-    # The XELA server's websocket (xela_server's port, 5000 by default; some installations use the LAN address).
-    url: str = "ws://127.0.0.1:5000"
-    # Preset name ("per_tip", "allegro368") or {tip name: {sensor: key, taxels: [indices]}}; see docs/hardware.md.
-    fingertip_map: str | dict[str, Any] = "per_tip"
-    # Seconds of frames averaged by capture_baseline() (fingers free).
-    baseline_s: float = 2.0
-    # A sample older than this is stale (health()["stale"]); the recorder decides what to do with it.
-    stale_after_s: float = 0.2
-    # Reconnect backoff: first wait, doubled after each failed attempt up to the maximum.
-    reconnect_min_s: float = 0.1
-    reconnect_max_s: float = 2.0
-    # connect() waits this long for the first valid frame before raising XelaConnectionError.
-    connect_timeout_s: float = 5.0
-    # Use the server's "calibrated" values (newtons) when every mapped sensor carries them.
-    use_calibrated: bool = False
-    # Upper bound on one websocket message (bytes); larger ones are refused (memory safety).
-    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
-    # Dropout rule (the TaSA lab's): reject a frame when this fraction of a tip's counts are <= the level.
-    dropout_level: float = DEFAULT_DROPOUT_LEVEL
-    dropout_fraction: float = DEFAULT_DROPOUT_FRACTION
-    # Websocket keepalive pings (s); 0 disables them (for a server that does not answer pings).
-    ping_interval_s: float = 20.0
-
-    def validate(self, profile: HandProfile = DEFAULT_PROFILE) -> FingertipMap:
-        """Check every field (raises XelaConfigError naming it) and return the resolved fingertip map."""
-        try:
-            parse_uri(self.url)
-        except InvalidURI:
-            raise XelaConfigError(
-                f"XELA url {self.url!r} is not a ws:// or wss:// URL, e.g. ws://127.0.0.1:5000"
-            ) from None
-        positive = {
-            "baseline_s": self.baseline_s,
-            "stale_after_s": self.stale_after_s,
-            "reconnect_min_s": self.reconnect_min_s,
-            "reconnect_max_s": self.reconnect_max_s,
-            "connect_timeout_s": self.connect_timeout_s,
-            "max_message_bytes": self.max_message_bytes,
-        }
-        for name, value in positive.items():
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise XelaConfigError(f"XELA config {name}={value!r} must be a positive number")
-        if self.reconnect_max_s < self.reconnect_min_s:
-            raise XelaConfigError(
-                f"XELA config reconnect_max_s={self.reconnect_max_s} is below reconnect_min_s={self.reconnect_min_s}"
-            )
-        if not 0 < self.dropout_fraction <= 1:
-            raise XelaConfigError(f"XELA config dropout_fraction={self.dropout_fraction} must be in (0, 1]")
-        if self.ping_interval_s < 0:
-            raise XelaConfigError(f"XELA config ping_interval_s={self.ping_interval_s} must be >= 0 (0: off)")
-        return resolve_fingertip_map(self.fingertip_map, profile)
-
-
 @dataclass(frozen=True)
 class TactileSample:
     """The latest tactile frame for the profile's fingertips.
@@ -152,8 +80,8 @@ class TactileSample:
     timestamp_ns: time.monotonic_ns() when the frame arrived here.
     """
 
-    values: np.ndarray
-    raw: np.ndarray
+    values: npt.NDArray[np.float32]
+    raw: npt.NDArray[np.float32]
     baseline_applied: bool
     counter: int
     server_time: float
@@ -186,13 +114,13 @@ class XelaStream:
         self._connected = False
         self._frame: XelaFrame | None = None
         self._frame_ns = 0
-        self._baseline: np.ndarray | None = None
+        self._baseline: npt.NDArray[np.float32] | None = None
         self._counters = _Counters()
         self._times: collections.deque[int] = collections.deque(maxlen=_RATE_HISTORY)
         self._first_ns = 0
         self._last_counter: int | None = None
         self._unknown_since_counter = 0  # rejected frames of unknown counter since the last known one
-        self._capture: list[np.ndarray] | None = None
+        self._capture: list[npt.NDArray[np.float32]] | None = None
         self._error: BaseException | None = None
         self._last_problem = ""
         self._warned: dict[str, float] = {}
@@ -245,7 +173,8 @@ class XelaStream:
         self.disconnect()
 
     @property
-    def is_connected(self) -> bool:
+    def connected(self) -> bool:
+        """True while the websocket to the server is open (False while reconnecting and after disconnect())."""
         return self._connected
 
     def error(self) -> BaseException | None:
@@ -262,7 +191,7 @@ class XelaStream:
         return self._sample_of(frame, t_ns, baseline)
 
     @staticmethod
-    def _sample_of(frame: XelaFrame, t_ns: int, baseline: np.ndarray | None) -> TactileSample:
+    def _sample_of(frame: XelaFrame, t_ns: int, baseline: npt.NDArray[np.float32] | None) -> TactileSample:
         raw = frame.raw.copy()
         values = raw - baseline if baseline is not None else raw.copy()
         return TactileSample(
@@ -290,12 +219,12 @@ class XelaStream:
 
     # ----- baseline -----
     @property
-    def baseline(self) -> np.ndarray | None:
+    def baseline(self) -> npt.NDArray[np.float32] | None:
         """The per-taxel baseline (tips, taxels, 3) float32 in use, or None."""
         with self._lock:
             return None if self._baseline is None else self._baseline.copy()
 
-    def set_baseline(self, baseline: np.ndarray | None) -> None:
+    def set_baseline(self, baseline: npt.ArrayLike | None) -> None:
         """Use a stored baseline (tips, taxels, 3), e.g. the one kept with a dataset; None clears it."""
         if baseline is None:
             with self._lock:
@@ -312,7 +241,7 @@ class XelaStream:
         with self._lock:
             self._baseline = arr.copy()
 
-    def capture_baseline(self, duration_s: float | None = None) -> np.ndarray:
+    def capture_baseline(self, duration_s: float | None = None) -> npt.NDArray[np.float32]:
         """Average the raw frames arriving over duration_s (config.baseline_s) and use it; fingers free.
 
         Blocks for the duration; raises XelaBaselineError if no valid frame arrived meanwhile.
@@ -320,7 +249,7 @@ class XelaStream:
         duration = self.config.baseline_s if duration_s is None else float(duration_s)
         if not duration > 0:
             raise XelaBaselineError(f"baseline duration must be positive, got {duration_s!r}")
-        frames: list[np.ndarray] = []
+        frames: list[npt.NDArray[np.float32]] = []
         with self._lock:
             self._capture = frames
         try:
@@ -333,7 +262,7 @@ class XelaStream:
                 f"no XELA frames from {self.config.url} during the {duration:g} s baseline"
                 f" ({self._last_problem or 'stream silent'}): check the server and health()"
             )
-        baseline = np.mean(np.stack(frames), axis=0, dtype=np.float64).astype(np.float32)
+        baseline = np.asarray(np.mean(np.stack(frames), axis=0, dtype=np.float64), dtype=np.float32)
         with self._lock:
             self._baseline = baseline
         log.info("XELA baseline captured from %d frames over %.1f s", len(frames), duration)
@@ -353,7 +282,7 @@ class XelaStream:
                 "connected": self._connected,
                 "frames_received": c.frames,
                 "dropped": c.dropped,
-                "rejected": {k: v for k, v in c.rejected.items() if v},
+                "rejected": dict(c.rejected),  # every reason of REJECT_REASONS, 0 until it happens
                 "rejected_total": sum(c.rejected.values()),
                 "reconnects": c.reconnects,
                 "connect_failures": c.connect_failures,
@@ -395,7 +324,7 @@ class XelaStream:
                 with connect(
                     cfg.url,
                     open_timeout=cfg.connect_timeout_s,
-                    max_size=cfg.max_message_bytes,
+                    max_size=cfg.max_message_bytes * CONNECTION_LIMIT_FACTOR,
                     ping_interval=cfg.ping_interval_s or None,
                     ping_timeout=cfg.ping_interval_s or None,
                     close_timeout=1.0,
@@ -434,7 +363,12 @@ class XelaStream:
                 continue
             except ConnectionClosed as e:
                 if isinstance(e.__cause__, PayloadTooBig) or (e.sent is not None and e.sent.code == 1009):
-                    self._reject("too_large", f"a message exceeded max_message_bytes={self.config.max_message_bytes}")
+                    limit = self.config.max_message_bytes * CONNECTION_LIMIT_FACTOR
+                    detail = (
+                        f"a message exceeded {limit} bytes ({CONNECTION_LIMIT_FACTOR} x max_message_bytes="
+                        f"{self.config.max_message_bytes}), so the connection was dropped"
+                    )
+                    self._reject("too_large", detail)
                 if not self._stop.is_set():
                     self._warn("closed", f"XELA server at {self.config.url} closed the connection ({e}); reconnecting")
                 return

@@ -8,7 +8,8 @@ layout the fingertips sit where the "allegro368" fingertip map says, and the pad
 
 Faults: `stall(seconds)` (no frames, connection kept), `disconnect_clients()`, and
 `inject(kind, n)` for "malformed" (bad JSON), "wrong_count" (a taxel's values missing),
-"counter_jump" (the counter skips n frames) and "dropout" (all values near zero).
+"counter_jump" (the counter skips n frames), "dropout" (all values near zero) and "oversized" (a valid
+frame padded to `oversized_bytes`, 600 KiB by default: just over the client's default max_message_bytes).
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
@@ -33,27 +36,31 @@ _ws_log = logging.getLogger(__name__ + ".websockets")
 _ws_log.setLevel(logging.WARNING)
 
 LAYOUTS: tuple[str, ...] = ("per_tip", "allegro368")
-FAULTS: tuple[str, ...] = ("malformed", "wrong_count", "counter_jump", "dropout")
+FAULTS: tuple[str, ...] = ("malformed", "wrong_count", "counter_jump", "dropout", "oversized")
 REST_XY = 32768
 VERSION = "1.8.0b_fake"
+# An "oversized" frame's size: just over the client's default max_message_bytes (512 KiB).
+OVERSIZED_BYTES = 600 * 1024
 # Frames a client may fall behind before the oldest are lost (a stuck client, not a slow one).
 CLIENT_QUEUE_FRAMES = 1000
 
-Source = Callable[[float], np.ndarray]
+Source = Callable[[float], npt.ArrayLike]
 
 
-def resting_source(profile: HandProfile = DEFAULT_PROFILE, seed: int = 0, noise: float = 2.0) -> Source:
+def resting_source(
+    profile: HandProfile = DEFAULT_PROFILE, seed: int = 0, noise: float = 2.0
+) -> Callable[[float], npt.NDArray[np.float64]]:
     """A free fingertip: x, y near 32768, z a per-taxel baseline in the tens of thousands, Gaussian noise."""
     rng = np.random.default_rng(seed)
     rest = resting_counts(profile.n_tips * profile.taxels_per_tip, seed).reshape(profile.tactile_shape)
 
-    def source(t: float) -> np.ndarray:
+    def source(t: float) -> npt.NDArray[np.float64]:
         return rest + rng.normal(0.0, noise, size=rest.shape)
 
     return source
 
 
-def resting_counts(n_taxels: int, seed: int = 0) -> np.ndarray:
+def resting_counts(n_taxels: int, seed: int = 0) -> npt.NDArray[np.float64]:
     """Resting counts (n_taxels, 3): the value a free taxel reads, different per taxel."""
     rng = np.random.default_rng(seed + 1)
     rest = np.empty((n_taxels, len(AXES)), dtype=np.float64)
@@ -62,7 +69,7 @@ def resting_counts(n_taxels: int, seed: int = 0) -> np.ndarray:
     return rest
 
 
-def _hex(counts: np.ndarray) -> str:
+def _hex(counts: npt.NDArray[np.int64]) -> str:
     return ",".join(map("{:04X}".format, counts.tolist()))
 
 
@@ -95,6 +102,8 @@ class FakeXelaServer:
         self.calibrated = calibrated
         self.include_integer = include_integer
         self.include_data = include_data
+        # Size (bytes) of a frame injected as "oversized"; a plain knob, change it at any time.
+        self.oversized_bytes = OVERSIZED_BYTES
         self.source = source or resting_source(profile, seed)
         self.fingertip_map: FingertipMap = resolve_fingertip_map(layout, profile)
         n_sensor_taxels = allegro368_total_taxels(profile) if layout == "allegro368" else profile.taxels_per_tip
@@ -185,7 +194,7 @@ class FakeXelaServer:
         if tips.shape != self.profile.tactile_shape:
             raise ValueError(f"XELA source returned shape {tips.shape}, expected {self.profile.tactile_shape}")
         now = time.time()
-        frame: dict = {
+        frame: dict[str, Any] = {
             "message": counter,
             "time": round(now, 3),
             "sensors": len(self._sensor_taxels),
@@ -196,14 +205,19 @@ class FakeXelaServer:
             counts = self._rest[key].copy()
             for tip in self.fingertip_map.tips_of_sensor(key):
                 counts[self.fingertip_map.taxel_index(tip)] = tips[tip]
-            counts = np.clip(np.rint(counts), 0, 0xFFFF).astype(np.int64)
+            ints = np.clip(np.rint(counts), 0, 0xFFFF).astype(np.int64)
             if fault == "dropout":
-                counts = np.zeros_like(counts)
-                counts[::4] = 1
-            flat = counts.reshape(-1)
+                ints = np.zeros_like(ints)
+                ints[::4] = 1
+            flat: npt.NDArray[np.int64] = ints.reshape(-1)
             if fault == "wrong_count" and key == self.fingertip_map.sensors[0]:
                 flat = flat[: -len(AXES)]  # one taxel short
-            sensor: dict = {"time": round(now - 0.0003, 4), "sensor": key, "model": "uSCu", "taxels": n_taxels}
+            sensor: dict[str, Any] = {
+                "time": round(now - 0.0003, 4),
+                "sensor": key,
+                "model": "uSCu",
+                "taxels": n_taxels,
+            }
             if self.include_data:
                 sensor["data"] = _hex(flat)
             if self.include_integer:
@@ -214,6 +228,10 @@ class FakeXelaServer:
             sensor["temp"] = [308.0] * n_taxels
             frame[key] = sensor
         frame["sendtime"] = round(time.time(), 3)
+        if fault == "oversized":
+            frame["padding"] = ""
+            pad = self.oversized_bytes - len(json.dumps(frame, separators=(",", ":")))
+            frame["padding"] = "x" * max(pad, 0)
         text = json.dumps(frame, separators=(",", ":"))
         if fault == "malformed":
             text = text[: len(text) // 2]

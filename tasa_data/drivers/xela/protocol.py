@@ -20,6 +20,7 @@ from operator import itemgetter
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.drivers.xela.taxel_map import FingertipMap, XelaError, resolve_fingertip_map
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
@@ -69,7 +70,7 @@ class XelaFrame:
 
     counter: int
     server_time: float
-    raw: np.ndarray
+    raw: npt.NDArray[np.float32]
     source: str
 
 
@@ -77,7 +78,7 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _hex_values(text: Any, key: str, counter: int) -> np.ndarray:
+def _hex_values(text: Any, key: str, counter: int) -> npt.NDArray[np.integer[Any]]:
     if not isinstance(text, str):
         raise XelaFrameError("bad_values", f'sensor "{key}" field "data" is not a string', counter)
     n = text.count(",") + 1
@@ -94,7 +95,8 @@ def _hex_values(text: Any, key: str, counter: int) -> np.ndarray:
     return np.fromiter((int(tok, 16) for tok in text.split(",")), dtype=np.int64, count=n)
 
 
-def _number_values(values: list | tuple, key: str, field: str, counter: int) -> np.ndarray:
+def _number_values(values: Any, key: str, field: str, counter: int) -> npt.NDArray[Any]:
+    arr: npt.NDArray[Any] | None
     try:
         arr = np.asarray(values)
     except (ValueError, TypeError, OverflowError):
@@ -107,7 +109,7 @@ def _number_values(values: list | tuple, key: str, field: str, counter: int) -> 
 
 def _sensor_values(
     sensor: Any, key: str, counter: int, calibrated: bool, picks: tuple[int, ...] | None, top: int = -1
-) -> tuple[np.ndarray, int, str]:
+) -> tuple[npt.NDArray[np.float32], int, str]:
     """(float32 values at `picks` (flat value indices, `top` the largest; None: all), taxel count, source field)."""
     if not isinstance(sensor, dict):
         raise XelaFrameError(
@@ -161,7 +163,9 @@ def _sensor_values(
     return arr.astype(np.float32), n_taxels, source
 
 
-def decode_sensor(sensor: Any, key: str, counter: int = -1, calibrated: bool = False) -> tuple[np.ndarray, str]:
+def decode_sensor(
+    sensor: Any, key: str, counter: int = -1, calibrated: bool = False
+) -> tuple[npt.NDArray[np.float32], str]:
     """All taxels of one sensor object as float32 (taxels, 3) and the field they came from.
 
     Raises XelaFrameError for a sensor the parser must reject (see REJECT_REASONS).
@@ -172,7 +176,7 @@ def decode_sensor(sensor: Any, key: str, counter: int = -1, calibrated: bool = F
 
 def parse_frame(
     message: str | bytes,
-    fingertip_map: FingertipMap | str | dict,
+    fingertip_map: FingertipMap | str | dict[str, Any],
     profile: HandProfile = DEFAULT_PROFILE,
     *,
     use_calibrated: bool = False,
@@ -200,7 +204,7 @@ def parse_frame(
     counter = doc.get("message")
     if isinstance(counter, str):
         return None  # control message ({"message": "Welcome"})
-    if not _is_int(counter) or counter < 0:
+    if not isinstance(counter, int) or isinstance(counter, bool) or counter < 0:
         raise XelaFrameError("bad_counter", f'frame counter "message" is {counter!r}, not a non-negative integer')
     t = doc.get("time")
     server_time = float(t) if isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t) else math.nan
@@ -216,7 +220,9 @@ def parse_frame(
         )
         parts.append(values)
     # Values arrive grouped by sensor; the map knows the order that puts the tips back in profile order.
-    grouped = (parts[0] if len(parts) == 1 else np.concatenate(parts)).reshape(n_tips, n_taxels * n_axes)
+    grouped: npt.NDArray[np.float32] = (parts[0] if len(parts) == 1 else np.concatenate(parts)).reshape(
+        n_tips, n_taxels * n_axes
+    )
     if fmap.profile_order is not None:
         grouped = grouped[fmap.profile_order]
     if source != "calibrated":

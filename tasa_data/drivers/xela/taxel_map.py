@@ -19,10 +19,11 @@ from __future__ import annotations
 import ast
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from tasa_data.drivers.errors import DriverConfigError, DriverError
 from tasa_data.hand import ALLEGRO_FINGERS, AXES, DEFAULT_PROFILE, HandProfile
@@ -62,51 +63,58 @@ class FingertipMap:
 
     tips: tuple[str, ...]
     sources: tuple[TipSource, ...]
+    # Cached per-sensor gathers, derived in __post_init__: the parser touches each sensor once however many
+    # tips it holds.
+    _by_sensor: dict[str, tuple[int, ...]] = field(init=False, repr=False, compare=False)
+    _index_arrays: tuple[npt.NDArray[np.intp], ...] = field(init=False, repr=False, compare=False)
+    _picks: dict[str, tuple[int, ...]] = field(init=False, repr=False, compare=False)
+    _max_pick: dict[str, int] = field(init=False, repr=False, compare=False)
+    _profile_order: npt.NDArray[np.intp] | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        # Cached per-sensor gathers: the parser touches each sensor once however many tips it holds.
         by_sensor: dict[str, list[int]] = {}
         for i, src in enumerate(self.sources):
             by_sensor.setdefault(src.sensor, []).append(i)
-        object.__setattr__(self, "_by_sensor", {k: tuple(v) for k, v in by_sensor.items()})
+        groups = {k: tuple(v) for k, v in by_sensor.items()}
+        object.__setattr__(self, "_by_sensor", groups)
         object.__setattr__(self, "_index_arrays", tuple(np.asarray(s.taxels, dtype=np.intp) for s in self.sources))
         # Flat value indices (taxel * axes + axis) of each sensor's tips, tip by tip: what the parser picks.
         n_axes = len(AXES)
         picks = {
             key: tuple(n_axes * k + a for i in tips for k in self.sources[i].taxels for a in range(n_axes))
-            for key, tips in self._by_sensor.items()  # type: ignore[attr-defined]
+            for key, tips in groups.items()
         }
         object.__setattr__(self, "_picks", picks)
         object.__setattr__(self, "_max_pick", {key: max(p) for key, p in picks.items()})
-        grouped = [i for tips in self._by_sensor.values() for i in tips]  # type: ignore[attr-defined]
+        grouped = [i for tips in groups.values() for i in tips]
         order = None if grouped == list(range(len(grouped))) else np.argsort(grouped)
         object.__setattr__(self, "_profile_order", order)
 
     @property
     def sensors(self) -> tuple[str, ...]:
         """Sensor keys the map reads, in first-use order."""
-        return tuple(self._by_sensor)  # type: ignore[attr-defined]
+        return tuple(self._by_sensor)
 
     def tips_of_sensor(self, sensor: str) -> tuple[int, ...]:
         """Profile tip indices whose taxels live in `sensor`."""
-        return self._by_sensor[sensor]  # type: ignore[attr-defined]
+        return self._by_sensor[sensor]
 
-    def taxel_index(self, tip: int) -> np.ndarray:
+    def taxel_index(self, tip: int) -> npt.NDArray[np.intp]:
         """Taxel indices (intp array) of profile tip `tip` inside its sensor."""
-        return self._index_arrays[tip]  # type: ignore[attr-defined]
+        return self._index_arrays[tip]
 
     def value_picks(self, sensor: str) -> tuple[int, ...]:
         """Flat value indices (taxel * axes + axis) the map reads from `sensor`, its tips in profile order."""
-        return self._picks[sensor]  # type: ignore[attr-defined]
+        return self._picks[sensor]
 
     def max_value_pick(self, sensor: str) -> int:
         """The largest flat value index the map reads from `sensor`."""
-        return self._max_pick[sensor]  # type: ignore[attr-defined]
+        return self._max_pick[sensor]
 
     @property
-    def profile_order(self) -> np.ndarray | None:
+    def profile_order(self) -> npt.NDArray[np.intp] | None:
         """Row order that takes tips grouped sensor by sensor back to profile order (None: already in it)."""
-        return self._profile_order  # type: ignore[attr-defined]
+        return self._profile_order
 
     def min_taxels(self, sensor: str) -> int:
         """The fewest taxels `sensor` must have for every mapped index to exist."""
@@ -114,7 +122,7 @@ class FingertipMap:
 
     def label(self, sensor: str, taxel: int) -> str | None:
         """The profile name of a sensor taxel (`index_tip t05`), or None if no tip maps it."""
-        for i in self._by_sensor.get(sensor, ()):  # type: ignore[attr-defined]
+        for i in self._by_sensor.get(sensor, ()):
             taxels = self.sources[i].taxels
             if taxel in taxels:
                 return f"{self.tips[i]} t{taxels.index(taxel):02d}"

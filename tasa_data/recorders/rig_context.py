@@ -1,0 +1,59 @@
+"""What a backend gets while one rig is built: the `RigContext` it shares, the `Factory` signature, `RigError`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from tasa_data.hand import HandProfile
+
+
+class RigError(RuntimeError):
+    """The rig could not be built or started; the message names the device and what to check."""
+
+
+@dataclass
+class RigContext:
+    """What the backends share while building one rig: the profile, the task, resources to clean up."""
+
+    profile: HandProfile
+    task: str
+    condition: dict[str, Any]
+    seed: int
+    preset: str
+    sim: Any = None  # the SimRig, when a device uses the sim backend
+    fakes: dict[str, Any] = field(default_factory=dict)
+    cleanup: list[Callable[[], None]] = field(default_factory=list)
+
+    def get_sim(self) -> Any:
+        """The simulated world every `sim` device of this rig shares, started on first use."""
+        if self.sim is None:
+            SimRig = simrig_class()
+            if SimRig is None:
+                raise RigError(
+                    "the sim backend needs tasa_data.sim.rig.SimRig, which is not importable: use --rig fake"
+                )
+            sim = SimRig(
+                task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile
+            )
+            sim.start()
+            self.sim = sim
+            self.cleanup.append(sim.stop)
+        return self.sim
+
+
+def simrig_class() -> Any:
+    """The simulated world's `SimRig` class, or None when the simulator is not installed."""
+    for module in ("tasa_data.sim", "tasa_data.sim.rig"):
+        try:
+            mod = __import__(module, fromlist=["SimRig"])
+        except ImportError:
+            continue
+        if hasattr(mod, "SimRig"):
+            return mod.SimRig
+    return None
+
+
+# A backend: factory(context, driver_config) returns the device's driver, not yet connected.
+Factory = Callable[[RigContext, Any], Any]
