@@ -46,10 +46,10 @@ clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache build *.egg-info
 
 bench: $(STAMP)
-	$(PY) benchmarks/run_all.py $(BENCH)
+	$(PY) benchmarks/run_all.py $(BENCH) $(if $(BENCH_ARGS),-- $(BENCH_ARGS))
 
 demo: $(STAMP)
-	$(PY) -m tasa_data.demo --fresh $(DEMO_ARGS)
+	$(PY) -m tasa_data.demo $(DEMO_ARGS)
 
 fuzz: $(STAMP)
 	$(PY) reliability/fuzz.py $(FUZZ_ARGS)

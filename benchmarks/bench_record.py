@@ -1,17 +1,22 @@
-"""Recording benchmark: the 10 Hz synchronizer on the simulated rig and on the wire fakes while episodes are saved.
+"""Recording benchmark: the 10 Hz clock and the samples it takes, each judged against the host's own floor.
 
-Records back-to-back episodes through the real session, writer thread included: four minutes on the
-simulated rig (the simulated world and the three fakes run inside the recorder's process), then two
-minutes on the `fake` rig (the wire-level fakes without the world: closer to a real rig, whose devices are
-not in the process), then two minutes on the `fake` rig while a thread of the recorder holds the GIL for
-tens of ms five times a second (`GilHog`). Episodes alternate where the 10 Hz clock runs: in the tick
-process (the default, with its 2 ms spin before each deadline and with a 10 ms one) and on a thread of the
-recorder, so they are compared in the same minutes. During each pass a bare 10 Hz deadline loop at the
-tick's priority runs in an otherwise idle process (the "host floor": on a shared VM the host pauses the
-guest for milliseconds, and no process can be more punctual than that). Then lerobot-record's pacing (sleep
-what is left of the period after each iteration, stop on elapsed time) runs on the same streams for
-comparison. Prints tick lateness p50/p99/max, sample ages per stream, frames per episode against
-fps x duration, commit time per episode, and CPU use. --quick: 30 s passes.
+Records back-to-back episodes through the real session, writer thread included, in four passes:
+- `sim`: the simulated rig (the world and the simulated devices);
+- `fake`: the wire-level fakes without the world (closer to a real rig);
+- `fake+hog`: the fake rig while a thread of the recorder holds the GIL for tens of ms five times a second;
+- `fake+busy`: the fake rig with two busy processes (`python3 -c "while True: pass"`) beside it.
+Episodes rotate between the clocks (`--clocks`: the tick process with its 2 ms spin, with a 10 ms spin, and a
+thread of the recorder), so every clock sees the same minutes. Through each pass a bare 10 Hz deadline loop
+runs in an otherwise idle process at the tick's priority (the host floor, tasa_data/recorders/host_floor.py,
+with the kernel's CPU pressure): no loop of ours can be more punctual than it.
+
+Per pass and clock it prints tick lateness p99 next to the floor's p99 (same pass), missed ticks next to the
+floor's missed periods, and per stream the sample age p99 next to the stream's period (from the rig config,
+as the quality gate uses it); then a Markdown table of the same figures. The quality gate keeps degraded
+episodes here (they are counted), so a pass always runs to its end.
+
+    python benchmarks/bench_record.py [--pass_s 60] [--episode_s 10] [--passes sim,fake,fake+hog,fake+busy]
+    make bench BENCH=record BENCH_ARGS="--pass_s 30"
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import threading
@@ -34,7 +40,9 @@ from _common import HostFloor, parse_args, report
 
 FPS = 10
 # Where the 10 Hz clock runs and how long it spins before each deadline, alternated episode by episode.
-MODES = {"process": ("process", 0.002), "process, 10 ms spin": ("process", 0.010), "thread": ("thread", 0.002)}
+CLOCKS = {"process": ("process", 0.002), "process-10ms": ("process", 0.010), "thread": ("thread", 0.002)}
+PASSES = ("sim", "fake", "fake+hog", "fake+busy")
+BUSY = "while True: pass"
 
 
 def _cpu_s() -> float:
@@ -71,166 +79,224 @@ class GilHog:
         self._thread.join()
 
 
-def _record_pass(backend: str, total_s: float, episode_s: float, compare_s: float = 0.0, hog: bool = False) -> dict:
-    """Record total_s of back-to-back episodes on `backend`; with compare_s, then the relative-sleep loop; with
-    hog, while a `GilHog` runs."""
+@contextlib.contextmanager
+def busy_processes(n: int):
+    """n CPU-bound processes beside the recorder (normal priority), stopped by their pids afterwards."""
+    procs = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(n)]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def _record_pass(tag: str, total_s: float, episode_s: float, clocks: list[str], compare_s: float = 0.0) -> dict:
+    """Record total_s of back-to-back episodes for one pass; with compare_s, then lerobot-record's pacing."""
     from tasa_data.datasets.tasks import get_task
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
     from tasa_data.recorders.episode import EpisodeBuffer
+    from tasa_data.recorders.quality import rig_periods_ms
     from tasa_data.recorders.rig import Rig
     from tasa_data.recorders.rig_config import RigConfig
     from tasa_data.recorders.session import RecordingSession, SessionSettings
     from tasa_data.recorders.sync import relative_sleep_run
 
+    backend = "sim" if tag == "sim" else "fake"
     frames = int(episode_s * FPS)
-    n_episodes = int(total_s // episode_s)
+    n_episodes = max(int(total_s // episode_s), len(clocks))
     task = get_task("self_touch")
-    lateness, ages, lengths, fifo = [], {}, [], []
-    by_mode: dict[str, list[np.ndarray]] = {m: [] for m in MODES}
-    ages_by_mode: dict[str, dict[str, list[np.ndarray]]] = {m: {} for m in MODES}
-    missed_by_mode = dict.fromkeys(MODES, 0)
+    late: dict[str, list[np.ndarray]] = {c: [] for c in clocks}
+    ages: dict[str, dict[str, list[np.ndarray]]] = {c: {} for c in clocks}
+    missed = dict.fromkeys(clocks, 0)
+    statuses: list[str] = []
+    degraded = 0
     rel = None
-    gil_hog = GilHog() if hog else contextlib.nullcontext()
+    load = GilHog() if tag == "fake+hog" else busy_processes(2) if tag == "fake+busy" else contextlib.nullcontext()
     with tempfile.TemporaryDirectory() as tmp:
         # Open the writer first, as tasa-record does: its imports (torch, datasets) hold the GIL for a while.
         writer = DatasetWriter(Path(tmp) / "bench", task.name, fps=FPS, rig=backend).open()
+        import gc
+
+        gc.collect()  # as tasa-record does before the devices connect
         rig = Rig(RigConfig().with_backend(backend), task=task.name).connect()
-        settings = SessionSettings(episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9)
+        periods = rig_periods_ms(rig.config)
+        settings = SessionSettings(
+            episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9, keep_degraded=True
+        )
         control = HeadlessControl(printer=lambda m: None)
-        wall0, cpu0 = time.monotonic(), _cpu_s()
         floor = HostFloor(period_s=1.0 / FPS, realtime_priority=settings.realtime_priority)
-        with floor, gil_hog, AsyncEpisodeWriter(writer) as aw:
+        fifo: list[bool] = []
+        with load as hog, floor, AsyncEpisodeWriter(writer) as aw:
+            wall0, cpu0 = time.monotonic(), _cpu_s()
             session = RecordingSession(rig, aw, task, {}, settings, control)
             orig_record = session.record_episode
 
-            def record_episode(attempt, saved):
+            def record_episode(attempt: int, saved: int):
+                nonlocal degraded
                 session._sync = None
-                mode = list(MODES)[attempt % len(MODES)]
-                session.settings.tick_isolation, session.settings.tick_spin_s = MODES[mode]
+                clock = clocks[attempt % len(clocks)]
+                session.settings.tick_isolation, session.settings.tick_spin_s = CLOCKS[clock]
                 result = orig_record(attempt, saved)
+                statuses.append(result.status)
                 if session._sync is None:
-                    print(f"attempt {attempt} did not start: {result.reason}", file=sys.stderr)
+                    print(f"[{tag}] attempt {attempt} did not start: {result.reason}", file=sys.stderr)
                     return result
                 st = session._sync.stats
                 fifo.append(session._sync.priority_applied)
-                lateness.append(st.lateness_ns[: st.ticks].copy())
-                by_mode[mode].append(st.lateness_ns[: st.ticks].copy())
-                missed_by_mode[mode] += st.missed_ticks
+                late[clock].append(st.lateness_ns[: st.ticks].copy())
+                missed[clock] += st.missed_ticks
                 for k, a in st.ages_ns.items():
-                    ages.setdefault(k, []).append(a[: st.ticks].copy())
-                    ages_by_mode[mode].setdefault(k, []).append(a[: st.ticks].copy())
-                if result.status == "saved":
-                    lengths.append(result.frames)
-                else:
-                    print(f"attempt {attempt} {result.status} after {result.frames} frames: {result.reason}")
+                    ages[clock].setdefault(k, []).append(a[: st.ticks].copy())
+                degraded += bool((result.sync.get("quality") or {}).get("degraded"))
+                if result.status != "saved":
+                    print(f"[{tag}] attempt {attempt} {result.status} after {result.frames} frames: {result.reason}")
                 return result
 
-            session.record_episode = record_episode
-            results = session.run()
+            session.record_episode = record_episode  # type: ignore[method-assign]
+            session.run()
             aw.flush()
-        wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0
+            wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0
         if compare_s:
             # lerobot-record's pacing on the same streams, same per-frame work (the buffer append).
             buf = EpisodeBuffer(rig.profile, int(compare_s * FPS) + 10)
             rel = relative_sleep_run(rig.streams(), FPS, compare_s, on_tick=lambda t: buf.append(t))
         rig.disconnect()
     return {
-        "backend": backend,
+        "tag": tag,
         "asked": n_episodes,
-        "frames": frames,
-        "results": results,
-        "lengths": lengths,
-        "late": np.concatenate(lateness) / 1e6 if lateness else np.zeros(1),
-        "ages": {k: np.concatenate(v) / 1e6 for k, v in ages.items()},
+        "statuses": statuses,
+        "degraded": degraded,
+        "late": {c: np.concatenate(v) / 1e6 if v else np.zeros(0) for c, v in late.items()},
+        "ages": {c: {k: np.concatenate(v) / 1e6 for k, v in d.items()} for c, d in ages.items()},
+        "missed": missed,
+        "periods": periods,
         "fifo": settings.realtime_priority if fifo and all(fifo) else 0,
         "commits": list(writer.commit_seconds),
-        "cpu_pct": 100.0 * cpu / wall,
+        "cpu_pct": 100.0 * cpu / max(wall, 1e-9),
         "floor": floor.result(),
         "rel": rel,
-        "by_mode": {m: np.concatenate(v) / 1e6 if v else np.zeros(0) for m, v in by_mode.items()},
-        "missed_by_mode": missed_by_mode,
-        "ages_by_mode": {m: {k: np.concatenate(v) / 1e6 for k, v in d.items()} for m, d in ages_by_mode.items()},
-        "hog_ms": list(gil_hog.held_ms) if hog else [],
+        "hog_ms": list(hog.held_ms) if isinstance(hog, GilHog) else [],
     }
 
 
-def _pass_figures(p: dict, tag: str) -> list[tuple]:
-    late, host, res = p["late"], p["floor"], p["results"]
-    lengths, frames = p["lengths"], p["frames"]
-    p99 = float(np.percentile(late, 99))
-    figures = [
-        (f"episodes saved ({tag})", len(lengths), "", f"{p['asked']} asked"),
-        (f"faulted attempts ({tag})", sum(r.status == "faulted" for r in res), "", "0"),
-        (f"frames per episode min ({tag})", int(min(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
-        (f"frames per episode max ({tag})", int(max(lengths)) if lengths else 0, "frames", f"= {frames} expected"),
-        (f"tick thread SCHED_FIFO priority ({tag})", p["fifo"], "", "0: normal"),
-        (f"tick lateness p50 ({tag})", float(np.percentile(late, 50)), "ms", ""),
-        (f"tick lateness p99 ({tag})", p99, "ms", "< 2 ms"),
-        (f"tick lateness max ({tag})", float(late.max()), "ms", ""),
-        (f"ticks over 2 ms late ({tag})", 100.0 * float((late > 2.0).mean()), "%", "under 1 % for p99 < 2 ms"),
-        (f"missed ticks, >= 1 period ({tag})", sum(r.sync.get("missed_ticks", 0) for r in res), "ticks", "0"),
-        (f"host floor lateness p99 ({tag})", host["p99_ms"], "ms", "bare 10 Hz loop, same pass"),
-        (f"host floor lateness max ({tag})", host["max_ms"], "ms", ""),
-        (f"host floor wake-ups over 2 ms late ({tag})", host["late_2ms_pct"], "%", "the VM's own stalls"),
-        (f"host floor wake-ups >= 1 period late ({tag})", host["missed_periods"], "ticks", "missed by the bare loop"),
-        (f"tick p99 / host floor p99 ({tag})", p99 / max(host["p99_ms"], 1e-9), "x", "same pass"),
+def _p99(a: np.ndarray) -> float:
+    return float(np.percentile(a, 99)) if a.size else 0.0
+
+
+def _pass_figures(p: dict) -> list[tuple]:
+    tag, host = p["tag"], p["floor"]
+    psi = host["cpu_pressure_pct"]
+    figures: list[tuple] = [
+        (f"[{tag}] episodes saved", p["statuses"].count("saved"), "", f"{len(p['statuses'])} attempts"),
+        (f"[{tag}] episodes degraded (quality gate)", p["degraded"], "", "kept and marked in this bench"),
+        (f"[{tag}] floor: bare 10 Hz loop late p99", host["p99_ms"], "ms", f"max {host['max_ms']:.1f} ms"),
+        (f"[{tag}] floor: missed periods", host["missed_periods"], "", f"of {host['wakeups']} wake-ups"),
+        (f"[{tag}] floor: CPU pressure", -1.0 if psi is None else psi, "%", "time a runnable task waited"),
+        (f"[{tag}] tick SCHED_FIFO priority", p["fifo"], "", "0: normal"),
+        (f"[{tag}] recorder CPU", p["cpu_pct"], "% of a core", ""),
     ]
-    for mode, a in p["by_mode"].items():
+    for clock, a in p["late"].items():
         if not a.size:
             continue
         figures += [
-            (f"  tick in a {mode}: p99 ({tag})", float(np.percentile(a, 99)), "ms", f"{a.size} ticks"),
-            (f"  tick in a {mode}: over 2 ms late ({tag})", 100.0 * float((a > 2.0).mean()), "%", ""),
-            (f"  tick in a {mode}: max ({tag})", float(a.max()), "ms", ""),
-            (f"  tick in a {mode}: missed ({tag})", p["missed_by_mode"][mode], "ticks", "0"),
+            (f"[{tag}/{clock}] tick lateness p99", _p99(a), "ms", f"floor p99 {host['p99_ms']:.2f} ms, goal +1 ms"),
+            (f"[{tag}/{clock}] missed ticks", p["missed"][clock], "", f"floor missed {host['missed_periods']}"),
         ]
-        for stream, ages in p["ages_by_mode"][mode].items():
-            figures.append((f"  tick in a {mode}: {stream} age p99 ({tag})", float(np.percentile(ages, 99)), "ms", ""))
+        for stream, ages in sorted(p["ages"][clock].items()):
+            period = p["periods"].get(stream)
+            goal = f"period {period:.1f} ms, goal <= {period + 2:.1f} ms" if period else ""
+            figures.append((f"[{tag}/{clock}] {stream} age p99", _p99(ages), "ms", goal))
     if p["hog_ms"]:
         h = p["hog_ms"]
-        figures.append((f"GIL held by the hog, median ({tag})", float(np.median(h)), "ms", f"{len(h)} times"))
-    figures += [
-        (f"CPU use while recording ({tag})", p["cpu_pct"], "% of one core", ""),
-    ]
+        figures.append((f"[{tag}] GIL held by the hog, median", float(np.median(h)), "ms", f"{len(h)} times"))
     return figures
 
 
+def _table(passes: list[dict]) -> str:
+    """The figures as a Markdown table (for docs/recording.md)."""
+    streams = sorted({s for p in passes for d in p["ages"].values() for s in d})
+    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure"]
+    head += [f"{s} age p99 (period)" for s in streams]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for p in passes:
+        host = p["floor"]
+        psi = "n/a" if host["cpu_pressure_pct"] is None else f"{host['cpu_pressure_pct']:.0f} %"
+        for clock, a in p["late"].items():
+            if not a.size:
+                continue
+            row = [p["tag"], clock, str(a.size), f"{_p99(a):.2f} ms", f"{host['p99_ms']:.2f} ms"]
+            row += [str(p["missed"][clock]), str(host["missed_periods"]), psi]
+            for s in streams:
+                ages = p["ages"][clock].get(s)
+                period = p["periods"].get(s)
+                cell = "-" if ages is None else f"{_p99(ages):.1f} ms"
+                row.append(cell + (f" ({period:.1f})" if period else ""))
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def _flags(ap) -> None:
+    ap.add_argument("--pass_s", type=float, default=60.0, help="seconds of recording per pass (default 60)")
+    ap.add_argument("--episode_s", type=float, default=10.0, help="episode length (default 10 s)")
+    ap.add_argument("--passes", default=",".join(PASSES), help=f"comma-separated, of {', '.join(PASSES)}")
+    ap.add_argument("--clocks", default=",".join(CLOCKS), help=f"comma-separated, of {', '.join(CLOCKS)}")
+    ap.add_argument("--compare_s", type=float, default=10.0, help="lerobot-record pacing after the fake pass (0: off)")
+
+
 def main() -> int:
-    args = parse_args(__doc__.splitlines()[0])
+    args = parse_args(__doc__.splitlines()[0], _flags)
     from tasa_data.recorders.rig_context import simrig_class
 
-    episode_s = 10.0 if args.quick else 20.0
-    passes = []
-    if simrig_class() is not None:
-        passes.append(("sim", _record_pass("sim", 30.0 if args.quick else 240.0, episode_s)))
-    compare_s = 10.0 if args.quick else 30.0
-    passes.append(("fake", _record_pass("fake", 30.0 if args.quick else 120.0, episode_s, compare_s=compare_s)))
-    passes.append(("fake+hog", _record_pass("fake", 30.0 if args.quick else 120.0, episode_s, hog=True)))
+    pass_s, episode_s = (20.0, 5.0) if args.quick else (args.pass_s, args.episode_s)
+    tags = [t.strip() for t in args.passes.split(",") if t.strip()]
+    clocks = [c.strip() for c in args.clocks.split(",") if c.strip()]
+    bad = [t for t in tags if t not in PASSES] + [c for c in clocks if c not in CLOCKS]
+    if bad:
+        print(f"bench_record: unknown pass or clock {bad}; passes {PASSES}, clocks {tuple(CLOCKS)}", file=sys.stderr)
+        return 2
+    if "sim" in tags and simrig_class() is None:
+        tags.remove("sim")
+    print(f"bench_record: passes {tags}, {pass_s:g} s each, {episode_s:g} s episodes, clocks {clocks}", flush=True)
+    passes: list[dict] = []
+    failed: list[str] = []
+    for tag in tags:
+        t0 = time.monotonic()
+        up = os.getloadavg()[0]
+        compare = args.compare_s if tag == "fake" else 0.0
+        try:
+            passes.append(_record_pass(tag, pass_s, episode_s, clocks, compare_s=compare))
+        except Exception as e:  # a rig that does not connect: the other passes still run
+            print(f"[{tag}] pass FAILED: {e}", file=sys.stderr)
+            failed.append(tag)
+            continue
+        print(f"[{tag}] pass done in {time.monotonic() - t0:.0f} s (load {up:.1f} -> {os.getloadavg()[0]:.1f})")
     figures: list[tuple] = []
-    for tag, p in passes:
-        figures += _pass_figures(p, tag)
-    main_tag, main_pass = passes[0]
-    for k, a in main_pass["ages"].items():
-        figures.append((f"sample age {k} p50 ({main_tag})", float(np.percentile(a, 50)), "ms", ""))
-        figures.append((f"sample age {k} p99 ({main_tag})", float(np.percentile(a, 99)), "ms", ""))
-    commits = main_pass["commits"]
-    rel = next(p["rel"] for _, p in passes if p["rel"] is not None)
-    rel_late = rel.lateness_ns[: rel.ticks] / 1e6
-    figures += [
-        ("episode commit (writer thread) median", float(np.median(commits)) if commits else 0.0, "s", ""),
-        ("episode commit max", float(max(commits)) if commits else 0.0, "s", ""),
-        (f"relative-sleep loop frames in {compare_s:g} s", int(rel.ticks), "frames", f"{int(compare_s * FPS)} ideal"),
-        ("relative-sleep drift from the 10 Hz grid (end)", float(rel_late[-1]) if rel_late.size else 0.0, "ms", ""),
-        (
-            "absolute-deadline frames / relative-sleep frames (per s)",
-            FPS / max(rel.ticks / compare_s, 1e-9),
-            "ratio",
-            ">= 1",
-        ),
-    ]
+    for p in passes:
+        figures += _pass_figures(p)
+    commits = [c for p in passes for c in p["commits"]]
+    if commits:
+        figures.append(("episode commit (writer thread) median", float(np.median(commits)), "s", ""))
+    rel = next((p["rel"] for p in passes if p["rel"] is not None), None)
+    if rel is not None:
+        rel_late = rel.lateness_ns[: rel.ticks] / 1e6
+        figures += [
+            (
+                f"relative-sleep loop frames in {args.compare_s:g} s",
+                int(rel.ticks),
+                "frames",
+                f"{args.compare_s * FPS:g}",
+            ),
+            ("relative-sleep drift from the 10 Hz grid (end)", float(rel_late[-1]) if rel_late.size else 0.0, "ms", ""),
+        ]
     report("record", figures, args.json)
-    return 0
+    print("\n" + _table(passes))
+    if failed:
+        print(f"\npasses that did not run: {', '.join(failed)}")
+    print(f"\nload average now {os.getloadavg()[0]:.2f} / {os.getloadavg()[1]:.2f} / {os.getloadavg()[2]:.2f}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,12 +1,22 @@
-"""Training throughput: tasa-train selftouch vs stock lerobot-train on the same generated dataset.
+"""Training throughput: tasa-train selftouch vs a plain eager in-memory PyTorch loop (and stock lerobot-train).
 
-Also: the dataset-to-array load time, the projected wall time of the paper's full schedules on this machine
-(phase 1: 200 episodes x 400 steps, batch 100, 20,000 epochs; phase 2: batch 300 sequences, 6,000 epochs),
-and select_action latency of tasa_motion rt_self. All figures from this one run; CPU unless a GPU is visible.
+Side by side in one run, alternating, ratios of medians (the machine is shared and noisy: only ratios count):
+- phase 1: tasa-train selftouch's samples/s vs the plain loop below (standard nn.Module FCN of Table I,
+  torch.optim.Adam, MSE, batch 100, the frames as tensors in memory, no DataLoader); goal >= 3x on CPU;
+- tasa-train start-up: process launch to the first training step (imports, dataset load, build); goal <= 5 s
+  on a quiet machine;
+- phase 2: seconds per epoch of rt_self (closed-loop predicted self-touch) vs rt_only; goal <= 2x;
+- stock lerobot-train on tasa_selftouch (pairing prev: one frame per item), samples/s;
+- the projected paper schedules (phase 1: 20,000 epochs over 200 x 400 frames, batch 100; phase 2: batch 300
+  sequences of 400 ticks, 6,000 epochs).
+
+`--device cuda` runs tasa-train on the GPU (whole-step CUDA graphs) and prints its samples/s and the projected
+phase-1 schedule; the plain loop then runs on the same GPU. select_action latency: bench_inference.py.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import statistics
@@ -24,6 +34,82 @@ from _common import parse_args, report  # noqa: E402
 
 PHASE1_SAMPLES = 200 * 400 * 20_000  # 1.6e9
 PHASE2_EPOCHS, PHASE2_BATCH, PHASE2_TICKS = 6_000, 300, 400
+
+
+def plain_loop_rate(X, Y, epochs: int, batch: int = 100, seed: int = 0) -> float:
+    """samples/s of the plain eager loop: nn.Sequential (Table I), Adam, MSE, index batches of in-memory tensors."""
+    import torch
+    from torch import nn
+
+    torch.manual_seed(seed)
+    model = nn.Sequential(
+        nn.Linear(X.shape[1], 64), nn.GELU(), nn.Dropout(0.2),
+        nn.Linear(64, 128), nn.GELU(), nn.Dropout(0.2),
+        nn.Linear(128, 64), nn.GELU(),
+        nn.Linear(64, Y.shape[1]), nn.GELU(),
+    ).to(X.device)  # fmt: skip
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    n = X.shape[0]
+    steps = n // batch
+    done = 0
+    sync = torch.cuda.synchronize if X.device.type == "cuda" else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        perm = torch.randperm(n, device=X.device)
+        for s in range(steps):
+            rows = perm[s * batch : (s + 1) * batch]
+            loss = nn.functional.mse_loss(model(X[rows]), Y[rows])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            done += batch
+    sync()
+    return done / (time.perf_counter() - t0)
+
+
+def tasa_train_run(root: Path, out: Path, epochs: int, device: str) -> dict:
+    """tasa-train selftouch in this process (its own samples/s over its training loop)."""
+    from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
+    from tasa_data.policies.training import RunOptions, train_selftouch
+
+    opts = RunOptions(
+        dataset_root=root,
+        output_dir=out,
+        epochs=epochs,
+        batch_size=100,
+        lr=1e-3,
+        device=device,
+        progress=False,
+        threads=1,
+        val_split=None,
+    )
+    return train_selftouch(opts, TasaSelftouchConfig(device="cpu", push_to_hub=False))
+
+
+def startup_seconds(root: Path, out: Path, device: str) -> dict:
+    """A fresh `tasa-train selftouch` process: launch to the first training step, and its dataset load."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable, "-m", "tasa_data.policies.train_cli", "selftouch", f"--dataset.root={root}",
+        f"--output_dir={out}", "--epochs=1", "--progress=false", f"--device={device}", "--dataset.val_split=none",
+    ]  # fmt: skip
+    t0 = time.time()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    total = time.time() - t0
+    if proc.returncode != 0:
+        print(proc.stderr[-2000:])
+        raise RuntimeError("tasa-train selftouch failed")
+    m = json.loads((out / "metrics.json").read_text())
+    return {"first_step_s": m["first_step_at"] - t0, "load_s": m["dataset_load_s"], "total_s": total}
+
+
+def import_seconds() -> float:
+    """A fresh interpreter importing what tasa-train selftouch imports before its first step."""
+    code = "import time; t=time.perf_counter(); import tasa_data.policies.training, tasa_data.policies.fused_fcn; "
+    code += "import tasa_data.policies.configuration_tasa_selftouch; print(time.perf_counter()-t)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    return float(out.strip().splitlines()[-1])
 
 
 def lerobot_train_rate(root: Path, workdir: Path, steps: int, workers: int) -> float:
@@ -54,130 +140,128 @@ def lerobot_train_rate(root: Path, workdir: Path, steps: int, workers: int) -> f
     return float(rates[-1])
 
 
-def tasa_train_rate(root: Path, workdir: Path, name: str, epochs: int, compile_: bool) -> dict:
-    from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
-    from tasa_data.policies.training import RunOptions, train_selftouch
-
-    opts = RunOptions(
-        dataset_root=root,
-        output_dir=workdir / name,
-        epochs=epochs,
-        batch_size=100,
-        lr=1e-3,
-        device="auto",
-        compile=compile_,
-        progress=False,
-        threads=1,
-        steps_per_call=10 if compile_ else 25,
-    )
-    return train_selftouch(opts, TasaSelftouchConfig(device="cpu", push_to_hub=False))
-
-
-def motion_step_seconds(ticks: int, batch: int, steps: int) -> float:
-    """Seconds per training step of rt_self (closed-loop self-touch) on random sequences."""
-    import torch
-    from policy_data import selftouch_checkpoint
-
+def motion_policy(variant: str, st_dir: Path, device: str):
     from tasa_data.policies.configuration_tasa_motion import TasaMotionConfig
     from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
 
-    with tempfile.TemporaryDirectory() as d:
-        cfg = TasaMotionConfig(device="cpu", variant="rt_self", selftouch_path=str(selftouch_checkpoint(Path(d))))
-        policy = TasaMotionPolicy(cfg).train()
+    cfg = TasaMotionConfig(device="cpu", variant=variant, selftouch_path=None if variant == "rt_only" else str(st_dir))
+    return TasaMotionPolicy(cfg).to(device).train()
+
+
+def motion_epoch_seconds(policy, batch: int, ticks: int, reps: int, device: str) -> float:
+    """Median seconds of one training step (one epoch of `batch` sequences) on random sequences."""
+    import torch
+
     opt = torch.optim.Adam(policy.get_optim_params(), lr=1e-3, fused=True)
     b = {
-        "observation.state": torch.rand(batch, ticks, 8) * 2 - 1,
-        "observation.tactile": torch.rand(batch, ticks, 180) * 2 - 1,
-        "action": torch.rand(batch, ticks + 1, 8) * 2 - 1,
+        "observation.state": torch.rand(batch, ticks, 8, device=device) * 2 - 1,
+        "observation.tactile": torch.rand(batch, ticks, 180, device=device) * 2 - 1,
+        "action": torch.rand(batch, ticks, 8, device=device) * 2 - 1,
     }
     times = []
-    for _ in range(steps + 1):
+    for _ in range(reps + 1):
         t0 = time.perf_counter()
-        loss, _ = policy.forward(b)
+        loss = policy.loss_terms(b)[0]
         opt.zero_grad()
         loss.backward()
         opt.step()
+        float(loss)
         times.append(time.perf_counter() - t0)
     return statistics.median(times[1:])
 
 
-def select_action_latency(n: int) -> tuple[float, float]:
-    import torch
-    from policy_data import selftouch_checkpoint
-
-    from tasa_data.policies.configuration_tasa_motion import TasaMotionConfig
-    from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
-
-    with tempfile.TemporaryDirectory() as d:
-        cfg = TasaMotionConfig(device="cpu", variant="rt_self", selftouch_path=str(selftouch_checkpoint(Path(d))))
-        policy = TasaMotionPolicy(cfg).eval()
-    frame = {"observation.state": torch.zeros(1, 8), "observation.tactile": torch.zeros(1, 180)}
-    lat = []
-    with torch.inference_mode():
-        for i in range(n + 50):
-            t0 = time.perf_counter()
-            policy.select_action(frame)
-            if i >= 50:
-                lat.append(time.perf_counter() - t0)
-    lat.sort()
-    return lat[len(lat) // 2] * 1e3, lat[int(0.99 * (len(lat) - 1))] * 1e3
-
-
 def main() -> int:
-    args = parse_args(__doc__.splitlines()[0])
+    def extra(ap) -> None:
+        ap.add_argument("--device", default="cpu", help="cpu or cuda (tasa-train and the plain loop)")
+        ap.add_argument("--lerobot", action="store_true", help="also time stock lerobot-train (slow)")
+        ap.add_argument("--episodes", type=int, default=0, help="generated episodes (default 12; quick 6)")
+        ap.add_argument("--length", type=int, default=0, help="frames per episode (default 200; quick 100)")
+        ap.add_argument("--epochs", type=int, default=0, help="epochs per timed run (default 10; quick 3)")
+
+    args = parse_args(__doc__.splitlines()[0], extra)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
-    from policy_data import write_dataset
+    from policy_data import selftouch_checkpoint, write_dataset
 
     from tasa_data.datasets.loading import load_episodes
+    from tasa_data.policies.scaling import minmax_stats
+    from tasa_data.policies.training import selftouch_tensors
 
+    device = args.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        print("--device cuda: no CUDA GPU visible here; nothing to measure")
+        return 2
     torch.set_num_threads(1)
-    n_eps, length = (10, 100) if args.quick else (40, 250)
+    n_eps = args.episodes or (6 if args.quick else 12)
+    length = args.length or (100 if args.quick else 200)
+    reps = 2 if args.quick else 3
+    epochs = args.epochs or (3 if args.quick else 10)
+    figures: list[tuple[str, float | int | str, str, str]] = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        root = write_dataset(work / "bench", n_episodes=n_eps, length=length, test_every=10)
-        loads = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            arrays = load_episodes(root, split="train")
-            loads.append(time.perf_counter() - t0)
-        load_s = min(loads)
+        root = write_dataset(work / "bench", n_episodes=n_eps, length=length, test_every=0)
+        arrays = load_episodes(root, split=None)
+        stats = {
+            "observation.state": minmax_stats(arrays.state),
+            "observation.tactile": minmax_stats(arrays.tactile),
+            "action": minmax_stats(arrays.action),
+        }
+        X, Y = selftouch_tensors(arrays, stats, "prev", "state", torch.device(device))
         frames = arrays.num_frames
 
-        epochs = 3 if args.quick else 20
-        eager = tasa_train_rate(root, work, "eager", epochs, compile_=False)
-        # Compiling takes minutes on a loaded 2-core machine: opt in with TASA_BENCH_COMPILE=1.
-        want_compiled = os.environ.get("TASA_BENCH_COMPILE") == "1"
-        compiled = tasa_train_rate(root, work, "compiled", epochs, compile_=True) if want_compiled else None
-        steps = 100 if args.quick else 400
-        lr_rates = {w: lerobot_train_rate(root, work, steps, w) for w in (0, 2)}
-        m_ticks = 20 if args.quick else 40
-        m_step = motion_step_seconds(m_ticks, PHASE2_BATCH, 1 if args.quick else 2)
-        p50, p99 = select_action_latency(300 if args.quick else 2000)
+        plain, tasa, ratios = [], [], []
+        for r in range(reps):  # alternating: plain loop, tasa-train, plain loop, ...
+            p = plain_loop_rate(X, Y, epochs)
+            t = tasa_train_run(root, work / f"tasa{r}", epochs, device)["samples_per_s"]
+            plain.append(p)
+            tasa.append(t)
+            ratios.append(t / p)
+            print(
+                f"  round {r}: plain loop {p:,.0f} samples/s, tasa-train {t:,.0f} samples/s ({t / p:.2f}x)", flush=True
+            )
+        starts = [startup_seconds(root, work / f"start{r}", device) for r in range(reps)]
+        imp = statistics.median(import_seconds() for _ in range(reps))
 
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    best_lr = max(lr_rates.values())
-    best_tasa = max(eager["samples_per_s"], compiled["samples_per_s"] if compiled else 0.0)
-    where = "measured on GPU" if device == "cuda" else "projected from CPU"
-    phase2_h = PHASE2_EPOCHS * m_step * (PHASE2_TICKS / m_ticks) / 3600
-    figures = [
-        ("dataset frames (train split)", frames, "frames", ""),
-        ("dataset -> arrays load time", load_s, "s", f"{frames / load_s:,.0f} frames/s"),
-        ("lerobot-train, num_workers=0, OMP=1", lr_rates[0], "samples/s", ""),
-        ("lerobot-train, num_workers=2, OMP=1", lr_rates[2], "samples/s", ""),
-        ("tasa-train selftouch (fused, eager)", eager["samples_per_s"], "samples/s", ""),
-    ]
-    if compiled:
-        figures.append(("tasa-train selftouch (fused, compiled)", compiled["samples_per_s"], "samples/s", ""))
+        with tempfile.TemporaryDirectory() as d:
+            st_dir = selftouch_checkpoint(Path(d))
+            m_ticks = 20 if args.quick else 40
+            m_batch = 60 if args.quick else PHASE2_BATCH
+            pols = {v: motion_policy(v, st_dir, device) for v in ("rt_only", "rt_self")}
+        m_times: dict[str, list[float]] = {"rt_only": [], "rt_self": []}
+        for _ in range(reps):
+            for v in ("rt_only", "rt_self"):
+                m_times[v].append(motion_epoch_seconds(pols[v], m_batch, m_ticks, 2, device))
+        lr_rate = lerobot_train_rate(root, work, 100 if args.quick else 300, 0) if args.lerobot else None
+
+    best = statistics.median(tasa)
+    where = "measured on GPU" if device.startswith("cuda") else "projected from CPU"
+    m_only, m_self = statistics.median(m_times["rt_only"]), statistics.median(m_times["rt_self"])
     figures += [
-        ("speed-up vs best lerobot-train", best_tasa / best_lr, "x", "goal >= 20x"),
-        (f"phase 1 full schedule ({where}, {device})", PHASE1_SAMPLES / best_tasa / 3600, "h", "goal <= 1 h on a GPU"),
-        ("phase 1 full schedule with lerobot-train", PHASE1_SAMPLES / best_lr / 3600, "h", ""),
-        (f"phase 2 step, rt_self, batch 300 x {m_ticks} ticks", m_step, "s", ""),
-        (f"phase 2 full schedule ({where}; 1 step/epoch of 300 x 400)", phase2_h, "h", "upper bound"),
-        ("select_action rt_self p50 (CPU)", p50, "ms", ""),
-        ("select_action rt_self p99 (CPU)", p99, "ms", "goal < 2 ms"),
-    ]
+        ("dataset frames", frames, "frames", ""),
+        (f"plain eager loop ({device}, median)", statistics.median(plain), "samples/s", ""),
+        (f"tasa-train selftouch ({device}, median)", best, "samples/s", ""),
+        ("tasa-train / plain loop (median of ratios)", statistics.median(ratios), "x", "goal >= 3x on CPU"),
+        ("tasa-train start-up: launch to first step", statistics.median(s["first_step_s"] for s in starts), "s",
+         "goal <= 5 s quiet"),
+        ("  of which imports (fresh interpreter)", imp, "s", ""),
+        ("  of which dataset load", statistics.median(s["load_s"] for s in starts), "s", ""),
+        (f"phase 1 paper schedule ({where}, {device})", PHASE1_SAMPLES / best / 3600, "h", "goal < 1 h on a GPU"),
+        (f"phase 2 epoch rt_only ({m_batch} x {m_ticks} ticks)", m_only, "s", ""),
+        (f"phase 2 epoch rt_self ({m_batch} x {m_ticks} ticks)", m_self, "s", ""),
+        ("rt_self / rt_only per epoch", m_self / m_only, "x", "goal <= 2x"),
+        (f"phase 2 paper schedule rt_self ({where})",
+         PHASE2_EPOCHS * m_self * (PHASE2_BATCH / m_batch) * (PHASE2_TICKS / m_ticks) / 3600, "h", "upper bound"),
+    ]  # fmt: skip
+    if lr_rate is not None:
+        figures += [
+            ("stock lerobot-train, pairing prev, num_workers=0", lr_rate, "samples/s", ""),
+            ("tasa-train / stock lerobot-train", best / lr_rate, "x", ""),
+        ]
+    try:
+        load = os.getloadavg()[0]
+        figures.append(("load average (1 min) at the end", load, "", ""))
+    except OSError:
+        pass
     report("train", figures, args.json)
     return 0
 

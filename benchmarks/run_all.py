@@ -24,7 +24,10 @@ def _reliability_rows() -> list[dict]:
 
 
 def main() -> int:
-    only = sys.argv[1:]
+    argv = sys.argv[1:]
+    # `run_all.py record -- --pass_s 30`: what follows `--` goes to each chosen bench (make bench BENCH_ARGS=...).
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    only = argv[: argv.index("--")] if "--" in argv else argv
     scripts = sorted(HERE.glob("bench_*.py"))
     if only:
         scripts = [s for s in scripts if any(o in s.stem for o in only)]
@@ -35,7 +38,7 @@ def main() -> int:
         for script in scripts:
             t0 = time.monotonic()
             print(f"\n### {script.name}", flush=True)
-            rc = subprocess.call([sys.executable, str(script)], env=env)
+            rc = subprocess.call([sys.executable, str(script), *extra], env=env)
             print(f"### {script.name}: {'ok' if rc == 0 else f'FAILED (exit {rc})'} in {time.monotonic() - t0:.0f} s")
             if rc != 0:
                 failed.append(script.name)

@@ -10,7 +10,8 @@ Right after the recorder reports an episode saved, the harness reads that episod
 dataset and keeps a hash of its frames. After each kill it checks that every episode reported saved is
 still there and hashes the same after the repair that the next start runs (`tasa_data.datasets.repair
 .repair`), that stock `LeRobotDataset` loads the dataset with one episode per sidecar record, and that
-`tasa-dataset check` passes (in-process every trial, through the CLI every `--cli_check_every`).
+`tasa-dataset check` passes (in-process every trial, through the CLI every `--cli_check_every`). It counts
+the entries in /dev/shm before and after the trials and names any shared-memory file a killed recorder left.
 """
 
 from __future__ import annotations
@@ -73,6 +74,28 @@ def episode_hash(root: Path, episode_index: int) -> tuple[str, int] | None:
     return digest.hexdigest(), rows
 
 
+SHM_DIR = Path("/dev/shm")
+SHM_NAME_RE = re.compile(r"^tasa-[a-z]+-(\d+)-\d+$")  # tasa-allegro-PID-NS, tasa-board-PID-NS
+
+
+def shm_entries() -> set[str]:
+    """The names in /dev/shm (empty where the system has none)."""
+    try:
+        return set(os.listdir(SHM_DIR))
+    except OSError:
+        return set()
+
+
+def shm_left_by(pids: set[int], names: set[str]) -> list[str]:
+    """The toolkit's shared-memory files in `names` made by one of the processes `pids`."""
+    out = []
+    for name in sorted(names):
+        m = SHM_NAME_RE.match(name)
+        if m and int(m.group(1)) in pids:
+            out.append(name)
+    return out
+
+
 def record_cmd(root: Path, rig: str, episode_s: float, seed: int) -> list[str]:
     return [
         sys.executable,
@@ -84,6 +107,7 @@ def record_cmd(root: Path, rig: str, episode_s: float, seed: int) -> list[str]:
         f"--episode_s={episode_s}",
         "--headless=true",
         "--baseline_s=0.2",
+        "--keep_degraded=true",  # durability is tried here, not freshness: the quality gate keeps, marked
         f"--seed={seed}",
         f"--root={root}",
         "--log_level=WARNING",
@@ -175,12 +199,15 @@ def run_trials(
     problems: list[str] = []
     trial_seconds = []
     t_start = time.monotonic()
+    shm_before = shm_entries()
+    recorder_pids: set[int] = set()
     for trial in range(trials):
         t0 = time.monotonic()
         proc = subprocess.Popen(
             record_cmd(root, rig, episode_s, seed * 1000 + trial), env=env, stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )  # fmt: skip
+        recorder_pids.add(proc.pid)
         watcher = _Watcher(proc, root, kept)
         early = rng.random() < 0.1  # some kills land during start-up, before this session saved anything
         sig = signal.SIGTERM if rng.random() < 0.25 else signal.SIGKILL
@@ -221,6 +248,12 @@ def run_trials(
     lost = sum("LOST" in p or "CHANGED" in p for p in problems)
     final = verify(root, kept, cli_check=True)
     problems += [f"final: {p}" for p in final]
+    # Shared memory: the PD process's block and the sample board are unlinked as soon as they are made, so no
+    # kill leaves one. Growth counts every entry (other programs on the machine too); left counts the recorders'.
+    shm_after = shm_entries()
+    shm_left = shm_left_by(recorder_pids, shm_after)
+    if shm_left:
+        problems.append(f"/dev/shm: {len(shm_left)} shared-memory files of killed recorders left: {shm_left[:5]}")
     return {
         "kind": "crash_trials",
         "rig": rig,
@@ -230,6 +263,10 @@ def run_trials(
         "sessions_resumed": resumed,
         "episodes_saved": len(kept),
         "saved_episodes_lost": lost,
+        "shm_entries_before": len(shm_before),
+        "shm_entries_after": len(shm_after),
+        "shm_growth": len(shm_after) - len(shm_before),
+        "shm_left_by_recorders": shm_left,
         "problems": problems,
         "seconds": round(time.monotonic() - t_start, 1),
         "seconds_per_trial": round(sum(trial_seconds) / max(1, len(trial_seconds)), 1),
@@ -243,6 +280,10 @@ def print_summary(s: dict) -> None:
     print(f"  sessions that resumed    {s['sessions_resumed']}")
     print(f"  episodes saved (kept)    {s['episodes_saved']}")
     print(f"  saved episodes lost      {s['saved_episodes_lost']}   (goal: 0)")
+    print(
+        f"  /dev/shm entries         {s['shm_entries_before']} before, {s['shm_entries_after']} after (growth "
+        f"{s['shm_growth']}); left by the killed recorders: {len(s['shm_left_by_recorders'])}   (goal: 0)"
+    )
     print(f"  problems                 {len(s['problems'])}")
     for p in s["problems"][:20]:
         print(f"    - {p}")

@@ -158,6 +158,7 @@ def run_session(
         fault_after_s=args.fault_after_s,
         max_faults=3,
         seed=seed,
+        keep_degraded=True,  # durability is soaked here, not freshness: the quality gate keeps, marked
     )
     events: list[tuple[int, str, dict]] = []  # (attempt index at injection, kind, params)
     session = None

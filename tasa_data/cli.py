@@ -6,6 +6,7 @@ accepts `--log-level` (or `--log_level`), and exits non-zero with a one-line rea
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import sys
@@ -25,6 +26,28 @@ Subcommand = tuple[type, Callable[[Any], int | None], str]
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
+
+
+_OS_ERROR_ADVICE = {
+    errno.EROFS: "the file system is read-only: copy the dataset to a writable place for this command "
+    "(info, check, export and coverage read a read-only dataset where it is)",
+    errno.EACCES: "permission denied: check the owner and mode of the folder (or run as its owner)",
+    errno.EPERM: "not permitted: check the owner and mode of the folder (or run as its owner)",
+    errno.ENOSPC: "no space left on the device: free space and run again",
+    errno.EDQUOT: "disk quota exceeded: free space and run again",
+    errno.EEXIST: "a file is in the way: check the path (a folder is expected there)",
+    errno.ENOTDIR: "part of the path is a file, not a folder: check the path",
+    errno.EISDIR: "it is a folder, not a file: check the path",
+}
+
+
+def os_error_message(e: OSError) -> str | None:
+    """One line naming the file and what to check for the OS errors an ordinary mistake causes (else None)."""
+    advice = _OS_ERROR_ADVICE.get(e.errno or 0)
+    if advice is None:
+        return None
+    where = e.filename if e.filename is not None else "a file"
+    return f"cannot write {where}: {advice}" if e.errno == errno.EROFS else f"{where}: {advice}"
 
 
 def _coerce(raw: str) -> Any:
@@ -125,6 +148,13 @@ def run_main[T](
         return int(rc or 0)
     except CliError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a read-only dataset, a file where a folder belongs, a full disk: not a traceback
+        message = os_error_message(e)
+        if message is None:
+            raise
+        log.debug("%s failed", prog, exc_info=True)
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

@@ -53,7 +53,7 @@ def episode_arrays(
     return arrays
 
 
-def _record(task: str, i: int, spec: Spec) -> sidecar.EpisodeRecord:
+def _record(task: str, i: int, spec: Spec, profile: HandProfile = DEFAULT_PROFILE) -> sidecar.EpisodeRecord:
     cat = get_task(task)
     return sidecar.EpisodeRecord(
         episode_index=i,
@@ -65,7 +65,7 @@ def _record(task: str, i: int, spec: Spec) -> sidecar.EpisodeRecord:
         length=spec.length,
         recorded_at=spec.recorded_at,
         sync={"ticks": spec.length},
-        baseline=[float(spec.source_id)] * 3,
+        baseline=[float(spec.source_id)] * profile.n_tactile,  # one raw value per taxel axis, as recorded
         extra={"source_id": spec.source_id},
     )
 
@@ -87,14 +87,16 @@ def make_dataset(
     """
     cat = get_task(task)
     written = {i: episode_arrays(spec, profile, fps, jitter_ns=jitter_ns) for i, spec in enumerate(specs)}
-    records = [_record(task, i, spec) for i, spec in enumerate(specs)]
+    records = [_record(task, i, spec, profile) for i, spec in enumerate(specs)]
     if layout == "writer":
         from tasa_data.datasets.writer import DatasetWriter
 
         with DatasetWriter(root, task, fps=fps, profile=profile, rig="sim") as w:
             for i, spec in enumerate(specs):
                 gt = {"contact": (written[i]["observation.state"][:, 0] % 2).astype(np.int8)} if ground_truth else None
-                w.write_episode({**written[i], "task": cat.task_string(spec.condition)}, _record(task, i, spec), gt)
+                w.write_episode(
+                    {**written[i], "task": cat.task_string(spec.condition)}, _record(task, i, spec, profile), gt
+                )
         sidecar.write_episodes(root, records)  # the writer sets split and rig itself: put the specs' labels back
         return written
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

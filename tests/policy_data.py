@@ -26,11 +26,11 @@ def synthetic_episode(
     phase = rng.uniform(0, 2 * np.pi, size=(3, n))
     wave = sum(np.sin(2 * np.pi * freq[k] * t + phase[k]) for k in range(3)) / 3.0
     cmd = lo + (hi - lo) * (0.5 + 0.45 * wave)
-    # The PD loop tracks the previous command with a small lag and a static offset.
-    q = 0.8 * cmd[:-1] + 0.2 * np.vstack([cmd[:1], cmd[:-2]]) + 0.01 * rng.standard_normal((length, n))
-    action = cmd[1:]  # the target in force at tick t (sent just before the tick)
+    # The PD loop tracks the target in force with a small lag and a static offset.
+    action = cmd[:-1]  # action[t]: the target in force at tick t (sent just before the tick)
+    q = 0.8 * action + 0.2 * np.vstack([action[:1], action[:-1]]) + 0.01 * rng.standard_normal((length, n))
     mixing = mixing if mixing is not None else default_mixing(profile)
-    tactile = tactile_of(q, np.vstack([action[:1], action[:-1]]), mixing)
+    tactile = tactile_of(q, action, mixing)  # the pairing "prev": (q_t, action[t])
     return {
         "observation.state": q.astype(np.float32),
         "observation.tactile": tactile.astype(np.float32),
@@ -43,9 +43,9 @@ def default_mixing(profile: HandProfile = DEFAULT_PROFILE, seed: int = 1234) -> 
     return rng.standard_normal((2 * profile.n_joints, profile.n_tactile)) / np.sqrt(profile.n_joints)
 
 
-def tactile_of(q: np.ndarray, cmd_prev: np.ndarray, mixing: np.ndarray) -> np.ndarray:
+def tactile_of(q: np.ndarray, cmd_in_force: np.ndarray, mixing: np.ndarray) -> np.ndarray:
     """Self-touch as a smooth function of the joints and the command in force: soft contact pressure."""
-    x = np.concatenate([q, q - cmd_prev], axis=1)
+    x = np.concatenate([q, q - cmd_in_force], axis=1)
     z = x @ mixing
     return 40.0 * np.log1p(np.exp(3.0 * (z - 0.5)))
 

@@ -514,3 +514,67 @@ def test_sim_skips_and_counts_periods_beyond_its_backlog(sim_bus):
         assert s["late_periods"] >= 33 - 5 - 10  # most of the stall beyond the backlog (slack for the load)
         assert s["late_sets"] > 0
         assert s["pose_sets_sent"] < _periods_elapsed(s, period)  # the skipped ones were not sent
+
+
+# ----------------------------------------------------------------------------------------------------------
+# no shared block left in /dev/shm by a process killed with SIGKILL
+# ----------------------------------------------------------------------------------------------------------
+
+_CONNECTING_CALLER = textwrap.dedent(
+    """
+    import sys, time
+    from tasa_data.drivers.allegro.driver import AllegroConfig
+    from tasa_data.drivers.allegro.process import AllegroHandProcess
+    drv, peer = sys.argv[1], sys.argv[2]
+    cfg = AllegroConfig(interface="tasa_link", channel=drv, bus_kwargs={"peer": peer}, pd_isolation="process",
+                        watchdog_s=0.5, connect_timeout_s=5.0, realtime_priority=0)
+    hand = AllegroHandProcess(cfg)
+    print("connecting", flush=True)
+    hand.connect()
+    time.sleep(120)
+    """
+)
+
+
+@pytest.mark.parametrize("delay_s", [0.05, 0.4])
+def test_a_caller_killed_while_its_pd_process_starts_leaves_no_shared_block(link, delay_s):
+    # The PD process takes about a second to start (a fresh interpreter importing python-can): the window in
+    # which a block made by name, and unlinked only by the child, stayed in /dev/shm after a SIGKILL.
+    with start_sim(link):
+        caller = subprocess.Popen(
+            [sys.executable, "-c", _CONNECTING_CALLER, *link], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
+            text=True,
+        )  # fmt: skip
+        try:
+            ready, _, _ = select.select([caller.stdout], [], [], 60.0)
+            assert ready and caller.stdout.readline().startswith("connecting")
+            time.sleep(delay_s)
+            caller.send_signal(signal.SIGKILL)
+            caller.wait(timeout=10.0)
+        finally:
+            if caller.poll() is None:
+                caller.kill()
+                caller.wait(timeout=10.0)
+            caller.stdout.close()
+        assert shm_blocks(caller.pid) == set()
+
+
+def test_a_shared_block_is_unlinked_as_soon_as_it_is_made_and_stale_ones_are_removed(tmp_path):
+    from tasa_data.drivers.allegro.shm import SHM_PREFIX, _Block, remove_stale_blocks
+
+    block = _Block(_Block.new_path(), 16, create=True)
+    try:
+        assert not os.path.exists(block.path) and block.fd is not None  # only the fd names it
+        block.ints[0] = 7
+    finally:
+        block.close(unlink=True)
+    # Files an earlier version left: the creator's pid is dead for one, alive (this process) for the other.
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f"{SHM_PREFIX}-{dead.pid}-123"
+    alive = tmp_path / f"{SHM_PREFIX}-{os.getpid()}-456"
+    other = tmp_path / "tasa-board-1-2"
+    for f in (stale, alive, other):
+        f.write_bytes(b"\0" * 8)
+    assert remove_stale_blocks(str(tmp_path)) == [str(stale)]
+    assert not stale.exists() and alive.exists() and other.exists()

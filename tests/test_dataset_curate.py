@@ -15,6 +15,7 @@ from tasa_data.datasets.atomic import DatasetEditError
 from tasa_data.datasets.export import read_frames
 from tasa_data.datasets.sidecar import load_ground_truth
 from tasa_data.datasets.tasks import get_task
+from tasa_data.hand import DEFAULT_PROFILE
 
 PENCIL = get_task("pencil")
 SPECS = [
@@ -74,7 +75,7 @@ def test_select_by_condition_makes_a_renumbered_dataset_and_leaves_the_source(ds
         (0, {"diameter": 0.7, "angle": -20}, 1),
         (1, {"diameter": 0.7, "angle": 0}, 4),
     ]
-    assert recs[1].rig == "real" and recs[0].baseline == [1.0] * 3
+    assert recs[1].rig == "real" and recs[0].baseline == [1.0] * DEFAULT_PROFILE.n_tactile
     _frames_equal(out, written, [0, 3])
     # the ground truth follows its episode
     np.testing.assert_array_equal(load_ground_truth(out, 1)["contact"], load_ground_truth(root, 3)["contact"])

@@ -11,12 +11,15 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from dataset_factory import Spec, make_dataset, markers
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.check import check_dataset, format_report
 from tasa_data.datasets.cli import main
+from tasa_data.datasets.export import read_frames
+from tasa_data.datasets.sidecar import load_ground_truth
 
 FPS = 20
 SELF_TOUCH = [Spec(source_id=i + 1, length=6, outcome=("success", "failure")[i % 2]) for i in range(12)]
@@ -164,6 +167,11 @@ def test_edit_then_check_passes_and_keeps_each_split(bases, tmp_path, task, edit
     for source_id, split in after.items():
         assert split == expected[source_id], f"source {source_id}: split {split}, it had {expected[source_id]}"
     assert sorted(after) == sorted(set(markers(result))), "sidecar records do not follow their frames"
+    # the ground truth follows its episode (the factory's is the frame marker's parity, frame by frame)
+    for e in read_frames(result):
+        gt = load_ground_truth(result, e.episode_index)
+        assert "contact" in gt, f"{edit}: episode {e.episode_index} lost its ground truth"
+        np.testing.assert_array_equal(gt["contact"], e.arrays["observation.state"][:, 0].astype(int) % 2)
     report = check_dataset(result)
     assert report.ok, format_report(report)
     assert main(["check", f"--root={result}"]) == 0

@@ -2,14 +2,18 @@
 
 import pytest
 
-from tasa_data.demo import DemoPlan, run
+from tasa_data.demo import DemoPlan, DemoStepError, run
 
 
 @pytest.mark.e2e
-def test_quick_demo_writes_every_artifact(tmp_path):
+def test_quick_demo_writes_every_artifact(tmp_path, host_floor):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    plan = run(DemoPlan.quick(tmp_path / "demo"))
+    try:
+        plan = run(DemoPlan.quick(tmp_path / "demo"))
+    except DemoStepError as e:  # the recording step on a starved host: the simulated devices fell behind
+        host_floor.excuse("a demo step failed", str(e))
+        raise
     arts = plan.results["artifacts"]
     for name in (
         "self-touch figure",

@@ -105,7 +105,7 @@ def test_sim_runner_refuses_condition_less_task():
 
 @pytest.mark.e2e
 def test_sim_rollout_records_predicate_outcomes(tmp_path):
-    pytest.importorskip("tasa_data.sim.objects", reason="the simulator's object tasks are not built yet")
+    pytest.importorskip("tasa_data.sim.expert", reason="the simulator's object tasks are not built yet")
     runner = SimTrialRunner("pencil", P, steps=20)
     summary = run_rollouts(runner, Hold(), tmp_path / "sim", "pencil", "hold", [{"diameter": 2.0, "angle": 0}], 2)
     recs = read_episodes(tmp_path / "sim")

@@ -63,7 +63,7 @@ def test_frozen_fcn_gets_no_gradient_and_stays_in_eval_mode(st_paths):
     batch = {
         "observation.state": torch.rand(B, L, 8) * 2 - 1,
         "observation.tactile": torch.rand(B, L, 180) * 2 - 1,
-        "action": torch.rand(B, L + 1, 8) * 2 - 1,
+        "action": torch.rand(B, L, 8) * 2 - 1,
     }
     for _ in range(3):
         loss, _ = policy.forward(batch)
@@ -80,7 +80,7 @@ def test_frozen_fcn_gets_no_gradient_and_stays_in_eval_mode(st_paths):
 def test_closed_loop_rollout_shapes_and_teacher_forcing_paths_agree(st_paths, variant):
     policy = make(st_paths, variant, selftouch_source="measured").eval()
     B, L = 3, 9
-    q, T, c = torch.rand(B, L, 8), torch.rand(B, L, 180), torch.rand(B, L + 1, 8)
+    q, T, c = torch.rand(B, L, 8), torch.rand(B, L, 180), torch.rand(B, L, 8)
     y_fused = policy.rollout(q, T, c, mix=1.0)
     assert y_fused.shape == (B, L, 196)
     # The step-by-step loop with (almost) full teacher forcing equals the fused LSTM call.
@@ -104,9 +104,62 @@ def test_select_action_keeps_state_until_reset(st_paths):
     # Ticks equal a teacher-forced rollout over the same frames (measured self-touch, rt_only).
     tf = make(st_paths, "rt_only").eval()
     q, T = torch.rand(1, 5, 8), torch.rand(1, 5, 180)
-    y = tf.rollout(q, T, torch.cat([q[:, :1], q], dim=1))
+    y = tf.rollout(q, T, q)
     steps = [tf.select_action({"observation.state": q[:, t], "observation.tactile": T[:, t]}) for t in range(5)]
     torch.testing.assert_close(torch.stack(steps, 1), tf.split(y)[2], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["rt_self", "rt_ext"])
+def test_predict_step_pairs_the_command_in_force_as_the_closed_loop_rollout_does(st_paths, variant):
+    # Free-running closed loop (mix = 0): the command in force at t+1 is the one emitted at t, in training
+    # (rollout) and at inference (predict_step) alike; the first tick gets the recorded action[0].
+    policy = make(st_paths, variant, inference_mix=0.0).eval()
+    q, T, c = torch.rand(1, 6, 8), torch.rand(1, 6, 180), torch.rand(1, 6, 8)
+    y = policy.rollout(q, T, c, mix=0.0)
+    policy.reset()
+    steps = [policy.predict_step({"observation.state": q[:, 0], "observation.tactile": T[:, 0], "action": c[:, 0]})]
+    steps += [policy.predict_step({"observation.state": q[:, t], "observation.tactile": T[:, t]}) for t in range(1, 6)]
+    torch.testing.assert_close(torch.stack([s["action"] for s in steps], 1), policy.split(y)[2], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch.stack([s["tactile"] for s in steps], 1), policy.split(y)[0], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["rt_self", "rt_ext"])
+def test_batched_closed_loop_rollout_equals_the_step_loop_with_its_gradients(st_paths, variant):
+    # mix = 1 with predicted self-touch takes the batched path (_rollout_closed); mix just below 1 the loop.
+    policy = make(st_paths, variant).eval()
+    q, T, c = torch.rand(3, 7, 8) * 2 - 1, torch.rand(3, 7, 180) * 2 - 1, torch.rand(3, 7, 8) * 2 - 1
+    grads = []
+    for mix in (1.0, 1.0 - 1e-7):
+        policy.zero_grad()
+        y = policy.rollout(q, T, c, mix=mix)
+        y.square().mean().backward()
+        grads.append((y.detach(), [p.grad.clone() for p in policy.get_optim_params()]))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=1e-4, atol=1e-5)
+    for a, b in zip(grads[0][1], grads[1][1]):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
+    assert all(p.grad is None for p in policy.selftouch.parameters())
+
+
+@pytest.mark.parametrize("variant", MOTION_VARIANTS)
+def test_folded_tick_equals_the_module_path(st_paths, variant):
+    policy = make(st_paths, variant, inference_mix=0.7).eval()
+    q, T = torch.rand(1, 5, 8) * 2 - 1, torch.rand(1, 5, 180) * 2 - 1
+    runs = []
+    for folded in (True, False):
+        policy.folded_tick = folded
+        policy.reset()
+        runs.append(torch.stack([policy.select_action({"observation.state": q[:, t], "observation.tactile": T[:, t]})
+                                 for t in range(5)]))  # fmt: skip
+    torch.testing.assert_close(runs[0], runs[1], rtol=1e-4, atol=1e-5)
+    # The folded weights follow the module's: change one and the next tick uses it.
+    with torch.no_grad():
+        policy.decoder[0].bias.add_(0.5)
+    policy.folded_tick = True
+    policy.reset()
+    a = policy.select_action({"observation.state": q[:, 0], "observation.tactile": T[:, 0]})
+    policy.folded_tick = False
+    policy.reset()
+    torch.testing.assert_close(a, policy.select_action({"observation.state": q[:, 0], "observation.tactile": T[:, 0]}))
 
 
 def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path):
@@ -118,7 +171,7 @@ def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path):
     shutil.rmtree(st_copy)  # the motion checkpoint carries the frozen FCN itself
     loaded = TasaMotionPolicy.from_pretrained(tmp_path / "motion")
     assert loaded.config.selftouch_pairing == "prev" and loaded.config.variant == "rt_ext"
-    q, T, c = torch.rand(2, 4, 8), torch.rand(2, 4, 180), torch.rand(2, 5, 8)
+    q, T, c = torch.rand(2, 4, 8), torch.rand(2, 4, 180), torch.rand(2, 4, 8)
     torch.testing.assert_close(loaded.rollout(q, T, c), policy.rollout(q, T, c), rtol=0, atol=0)
     assert not loaded.selftouch.training
 

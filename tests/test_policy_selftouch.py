@@ -57,19 +57,39 @@ def test_forward_and_select_action_shapes():
     assert policy.select_action({"observation.state": batch["observation.state"][0]}).shape == (1, nt)
 
 
-def test_pairing_prev_uses_previous_command_and_same_the_current():
+def test_pairing_prev_uses_the_command_in_force_and_same_the_next_one():
     n = DEFAULT_PROFILE.n_joints
-    action = torch.stack([torch.full((3, n), -0.5), torch.full((3, n), 0.5)], dim=1)  # [a[t-1], a[t]]
+    # lerobot's two frames under pairing=same: [action[t], action[t+1]].
+    action = torch.stack([torch.full((3, n), -0.5), torch.full((3, n), 0.5)], dim=1)
     state = torch.zeros(3, n)
     for pairing, expected in (("prev", -0.5), ("same", 0.5)):
         policy = make_policy(pairing=pairing).eval()
         got = policy.select_action({"observation.state": state, "action": action})
         want, _ = policy.predict_normalized(state, torch.full((3, n), expected))
         torch.testing.assert_close(got, policy.tactile_scaler.unnormalize(want))
-    assert TasaSelftouchConfig(device="cpu", pairing="prev").action_delta_indices == [-1, 0]
-    assert TasaSelftouchConfig(device="cpu", pairing="same").action_delta_indices is None
+    # prev needs only the frame's own action (no multi-frame lookup in stock lerobot-train); same action[t+1].
+    assert TasaSelftouchConfig(device="cpu", pairing="prev").action_delta_indices is None
+    assert TasaSelftouchConfig(device="cpu", pairing="same").action_delta_indices == [0, 1]
     with pytest.raises(ValueError, match="pairing"):
         TasaSelftouchConfig(device="cpu", pairing="next")
+
+
+def test_pairing_indices_agree_in_training_evaluation_and_lerobot():
+    from tasa_data.datasets.loading import EpisodeArrays
+    from tasa_data.evaluation.policy_io import paired_commands as eval_paired
+    from tasa_data.policies.training import paired_commands as train_paired
+
+    n = DEFAULT_PROFILE.n_joints
+    action = np.repeat(np.arange(7, dtype=np.float32)[:, None], n, axis=1)  # action[t] = t
+    arrays = EpisodeArrays.__new__(EpisodeArrays)
+    arrays.action = action
+    arrays.starts = np.array([0, 4])
+    arrays.lengths = np.array([4, 3])
+    # prev = action[t]; same = action[t+1], an episode's last frame its own action[t].
+    np.testing.assert_array_equal(train_paired(arrays, "prev")[:, 0], [0, 1, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(train_paired(arrays, "same")[:, 0], [1, 2, 3, 3, 5, 6, 6])
+    np.testing.assert_array_equal(eval_paired(action[4:], "prev")[:, 0], [4, 5, 6])
+    np.testing.assert_array_equal(eval_paired(action[4:], "same")[:, 0], [5, 6, 6])
 
 
 def test_feature_mismatch_names_the_flag():
@@ -162,3 +182,16 @@ def test_fused_step_equals_autograd_and_torch_adam():
     trainer.write_to(fcn)
     for a, b in zip(fcn.parameters(), ref.parameters()):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=2e-6)
+
+
+def test_fused_trainer_without_cuda_runs_eagerly_with_dropout():
+    torch.manual_seed(0)
+    fcn = SelftouchFCN(16, 188, [64, 128], [64], dropout=0.2)
+    trainer = FusedFCNTrainer(fcn, torch.full((188,), 1 / 188), dropout=0.2, lr=1e-3)
+    assert trainer.use_cuda_graph(3, 20) is False  # the CPU fallback: no graph, the same step eagerly
+    X, Y = torch.rand(200, 16) * 2 - 1, torch.rand(200, 188)
+    idx = torch.randint(0, 200, (3, 20))
+    before = trainer.flat.clone()
+    losses = trainer.run(X, Y, idx, torch.Generator().manual_seed(0))
+    assert losses.shape == (3,) and torch.isfinite(losses).all()
+    assert not torch.equal(before, trainer.flat) and int(trainer.step_count) == 3

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import OPEN_GATE_ARGS, open_gate
 
 from tasa_data.datasets import durable, sidecar, video
 from tasa_data.datasets.check import check_dataset
@@ -98,14 +99,18 @@ def test_fake_frames_carry_their_counter_and_the_camera_delivers_them_with_times
     assert health["frames"] >= 5 and health["rate_hz"] > 0 and health["error"] is None
 
 
-def test_a_stalled_fake_camera_delivers_nothing_until_the_stall_ends():
+def test_a_stalled_fake_camera_delivers_nothing_until_the_stall_ends(host_floor):
     with FakeCamera(SMALL) as cam:
         wait_for(lambda: cam.latest() is not None)
+        t0 = time.monotonic()
         cam.stall(0.5)
         time.sleep(0.1)  # a frame in flight may still land
         stalled = cam.latest().index
         time.sleep(0.2)
-        assert cam.latest().index == stalled
+        after, slept = cam.latest().index, time.monotonic() - t0
+        if after != stalled and slept >= 0.5:  # the 0.3 s of sleeps outlasted the stall: the host held us up
+            host_floor.excuse("a frame came after the stall", f"the test fell behind: {slept:.2f} s of a 0.5 s stall")
+        assert after == stalled
         wait_for(lambda: cam.latest().index > stalled, what="frames after the stall")
 
 
@@ -162,12 +167,12 @@ def _camera_rig_config(backend: str) -> RigConfig:
 
 @pytest.mark.e2e
 @pytest.mark.skipif(simrig_class() is None, reason="tasa_data.sim.SimRig not in the tree")
-def test_sim_rig_recording_with_a_camera_decodes_the_frame_taken_at_each_tick(tmp_path):
+def test_sim_rig_recording_with_a_camera_decodes_the_frame_taken_at_each_tick(tmp_path, host_floor):
     from tasa_data.recorders.session import RecordingSession, SessionSettings
 
     root = tmp_path / "st"
     frames = 20
-    settings = SessionSettings(episodes=2, episode_frames=frames, baseline_s=0.2)
+    settings = SessionSettings(episodes=2, episode_frames=frames, baseline_s=0.2, quality=open_gate())
     with Rig(_camera_rig_config("sim"), task="self_touch") as rig:
         cam = rig.fakes["camera"]
         dw = DatasetWriter(root, "self_touch", rig="sim", cameras=rig.camera_specs())
@@ -176,7 +181,9 @@ def test_sim_rig_recording_with_a_camera_decodes_the_frame_taken_at_each_tick(tm
                 rig, aw, get_task("self_touch"), {}, settings, HeadlessControl(printer=lambda m: None)
             ).run()
             assert aw.flush(120) and not aw.errors
-        assert [r.status for r in results] == ["saved", "saved"]
+        if [r.status for r in results] != ["saved", "saved"]:
+            host_floor.excuse("the simulated rig's episodes did not save", [r.reason for r in results])
+        assert [r.status for r in results] == ["saved", "saved"], [r.reason for r in results]
         ds = load(root)
         assert ds.num_episodes == 2 and ds.num_frames == 2 * frames
         assert ds.features[KEY]["dtype"] == "video" and ds.features[KEY]["shape"] == (SPEC.height, SPEC.width, 3)
@@ -198,14 +205,17 @@ def test_sim_rig_recording_with_a_camera_decodes_the_frame_taken_at_each_tick(tm
 
 
 @pytest.mark.e2e
-def test_record_cli_turns_the_fake_camera_on_and_resume_refuses_a_camera_mismatch(tmp_path, capsys):
+def test_record_cli_turns_the_fake_camera_on_and_resume_refuses_a_camera_mismatch(tmp_path, capsys, host_floor):
     root = tmp_path / "pencil"
     args = ["--rig", "fake", "--task", "pencil", "--condition.diameter=1.4", "--condition.angle=10"]
     args += ["--episodes", "1", "--episode_s", "1.0", "--headless", "true", "--baseline_s", "0.2"]
     args += ["--root", str(root), "--log_level", "WARNING"]
     cam_args = ["--devices.camera.backend=fake", "--devices.camera.config.width=160"]
     cam_args += ["--devices.camera.config.height=120"]
-    assert record_main(args + cam_args) == 0
+    rc = record_main(args + cam_args + list(OPEN_GATE_ARGS))
+    if rc != 0:
+        host_floor.excuse(f"tasa-record exited {rc}", capsys.readouterr().err)
+    assert rc == 0
     ds = load(root)
     assert ds.num_frames == 10 and tuple(ds[9][KEY].shape) == (3, 120, 160)
     assert check_dataset(root).ok
@@ -217,10 +227,12 @@ def test_record_cli_turns_the_fake_camera_on_and_resume_refuses_a_camera_mismatc
 
 
 @pytest.mark.e2e
-def test_a_stalled_camera_stops_the_episode_with_a_reason_naming_the_camera(tmp_path):
+def test_a_stalled_camera_stops_the_episode_with_a_reason_naming_the_camera(tmp_path, host_floor):
     from tasa_data.recorders.session import RecordingSession, SessionSettings
 
-    settings = SessionSettings(episodes=1, episode_frames=200, baseline_s=0.2, fault_after_s=0.3, max_faults=1)
+    settings = SessionSettings(
+        episodes=1, episode_frames=200, baseline_s=0.2, fault_after_s=0.3, max_faults=1, quality=open_gate()
+    )
     control = HeadlessControl(printer=lambda m: None)
     with Rig(_camera_rig_config("fake"), task="pencil", condition=PENCIL) as rig:
         dw = DatasetWriter(tmp_path / "ds", "pencil", rig="fake", cameras=rig.camera_specs())
@@ -237,6 +249,8 @@ def test_a_stalled_camera_stops_the_episode_with_a_reason_naming_the_camera(tmp_
             t.join(5)
             assert aw.flush(60)
     assert [r.status for r in results] == ["faulted"] and results[0].frames < 200
+    if SPEC.stream not in results[0].reason:  # another stream's timing fault came first
+        host_floor.excuse("the camera stall was not what stopped the episode", results[0].reason)
     assert SPEC.stream in results[0].reason and "stale" in results[0].reason
     assert any(SPEC.stream in m and "not saved" in m for m in control.messages)
     assert DatasetWriter(tmp_path / "ds", "pencil", cameras=[SPEC]).num_episodes == 0

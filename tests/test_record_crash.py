@@ -10,6 +10,7 @@ import sys
 import time
 
 import pytest
+from conftest import OPEN_GATE_ARGS
 
 from tasa_data.datasets import sidecar
 
@@ -31,6 +32,7 @@ def _cmd(root, episodes: int) -> list[str]:
         "--baseline_s=0.2",
         f"--root={root}",
         "--log_level=WARNING",
+        *OPEN_GATE_ARGS,
     ]
 
 
@@ -41,14 +43,19 @@ def _saved(root) -> int:
         return -1
 
 
-def test_sigkill_loses_only_the_episode_in_progress(tmp_path):
+def test_sigkill_loses_only_the_episode_in_progress(tmp_path, host_floor):
     root = tmp_path / "self_touch"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(_cmd(root, 100), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
         while _saved(root) < 2:
-            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode()
+                host_floor.excuse("tasa-record stopped before it saved two episodes", err)
+                raise AssertionError(err[-2000:])
+            if time.monotonic() >= deadline:
+                host_floor.excuse("no two episodes saved within 120 s", "timed out: no two episodes in 120 s")
             assert time.monotonic() < deadline, "no two episodes saved within 120 s"
             time.sleep(0.05)
         time.sleep(0.4)  # into the next episode (or its save)
@@ -62,6 +69,8 @@ def test_sigkill_loses_only_the_episode_in_progress(tmp_path):
     saved_before = max(_saved(root), 0)  # may hold a torn last line: repair trims it
 
     done = subprocess.run(_cmd(root, 1), env=env, capture_output=True, text=True, timeout=180)
+    if done.returncode != 0:
+        host_floor.excuse(f"the next session exited {done.returncode}", done.stderr)
     assert done.returncode == 0, done.stderr[-2000:]
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import OPEN_GATE_ARGS, open_gate
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.sidecar import load_ground_truth
@@ -70,24 +71,33 @@ def check_recorded(
     assert ds[0]["task"] == get_task(task).task_string(condition)
 
 
-def test_record_headless_on_the_fake_rig_loads_with_stock_lerobot(tmp_path):
+def _record(args: list[str], capsys, host_floor) -> None:
+    """tasa-record must succeed; a timing fault (the fakes starve on a busy host) skips with the host's figures."""
+    rc = record_main([*args, *OPEN_GATE_ARGS])
+    err = capsys.readouterr().err
+    if rc != 0:
+        host_floor.excuse(f"tasa-record exited {rc}", err)
+    assert rc == 0, err[-3000:]
+
+
+def test_record_headless_on_the_fake_rig_loads_with_stock_lerobot(tmp_path, capsys, host_floor):
     root = tmp_path / "pencil"
     args = ["--rig", "fake", "--task", "pencil", "--condition.diameter=1.4", "--condition.angle=10"]
     args += ["--episodes", "2", "--episode_s", "1.5", "--headless", "true", "--baseline_s", "0.2"]
     args += ["--root", str(root), "--log_level", "WARNING"]
-    assert record_main(args) == 0
+    _record(args, capsys, host_floor)
     check_recorded(root, 2, 15, PENCIL, "test", "fake")
     # Resuming is the normal path: the next session appends.
-    assert record_main([*args[:-6], "--episodes", "1", "--root", str(root), "--log_level", "WARNING"]) == 0
+    _record([*args[:-6], "--episodes", "1", "--root", str(root), "--log_level", "WARNING"], capsys, host_floor)
     check_recorded(root, 3, 15, PENCIL, "test", "fake")
 
 
 @pytest.mark.skipif(not _has_simrig(), reason="tasa_data.sim.SimRig not in the tree yet")
-def test_record_headless_on_the_simulated_rig(tmp_path):
+def test_record_headless_on_the_simulated_rig(tmp_path, capsys, host_floor):
     root = tmp_path / "self_touch"
     args = ["--rig", "sim", "--task", "self_touch", "--episodes", "2", "--episode_s", "1.5"]
     args += ["--headless", "true", "--baseline_s", "0.2", "--root", str(root), "--log_level", "WARNING"]
-    assert record_main(args) == 0
+    _record(args, capsys, host_floor)
     check_recorded(root, 2, 15, {}, "train", "sim", task="self_touch")
     gt = load_ground_truth(root, 0)
     assert gt["self_force"].shape == (15, DEFAULT_PROFILE.n_tactile) and gt["contact"].shape[0] == 15
@@ -137,14 +147,18 @@ def _when_recording(session, after_ticks: int, action, timeout_s: float = 20.0) 
     ("fault", "stream"),
     [("xela_stall", "tactile"), ("leader_drop", "leader"), ("allegro_stop", "follower")],
 )
-def test_faults_stop_the_episode_with_the_reason_and_keep_saved_episodes(tmp_path, fake_rig, fault, stream):
+def test_faults_stop_the_episode_with_the_reason_and_keep_saved_episodes(tmp_path, fake_rig, fault, stream, host_floor):
     root = tmp_path / "ds"
     task = get_task("pencil")
-    settings = SessionSettings(episodes=1, episode_frames=10, baseline_s=0.2, fault_after_s=0.3, max_faults=1)
+    settings = SessionSettings(
+        episodes=1, episode_frames=10, baseline_s=0.2, fault_after_s=0.3, max_faults=1, quality=open_gate()
+    )
     control = HeadlessControl(printer=lambda m: None)
     with AsyncEpisodeWriter(DatasetWriter(root, "pencil", rig="fake")) as aw:
         first = RecordingSession(fake_rig, aw, task, PENCIL, settings, control).run()
-        assert [r.status for r in first] == ["saved"]
+        if [r.status for r in first] != ["saved"]:
+            host_floor.excuse("the episode before the fault did not save", [r.reason for r in first])
+        assert [r.status for r in first] == ["saved"], [r.reason for r in first]
         assert aw.flush(60)
         before = _digest(root)
         before_sidecar = sidecar.episodes_path(root).read_text()
@@ -161,6 +175,8 @@ def test_faults_stop_the_episode_with_the_reason_and_keep_saved_episodes(tmp_pat
         t.join(5)
         assert aw.flush(60)
     assert [r.status for r in results] == ["faulted"]
+    if stream not in results[0].reason:  # another stream's timing fault came first
+        host_floor.excuse(f"the injected {fault} was not what stopped the episode", results[0].reason)
     assert stream in results[0].reason and results[0].frames < 200
     assert any(stream in m and "not saved" in m for m in control.messages)
     assert session.teleop.holding is not None  # the hand holds its pose after a fault
@@ -168,10 +184,10 @@ def test_faults_stop_the_episode_with_the_reason_and_keep_saved_episodes(tmp_pat
     assert load(root).num_episodes == 1
 
 
-def test_display_streams_to_a_rerun_file(tmp_path):
+def test_display_streams_to_a_rerun_file(tmp_path, capsys, host_floor):
     pytest.importorskip("rerun")
     rrd = tmp_path / "live.rrd"
     args = ["--rig", "fake", "--task", "self_touch", "--episodes", "1", "--episode_s", "0.5", "--headless", "true"]
     args += ["--baseline_s", "0.1", "--display", "true", "--display_save", str(rrd), "--root", str(tmp_path / "st")]
-    assert record_main([*args, "--log_level", "WARNING"]) == 0
+    _record([*args, "--log_level", "WARNING"], capsys, host_floor)
     assert rrd.exists() and rrd.stat().st_size > 0

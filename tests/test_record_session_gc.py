@@ -1,24 +1,39 @@
-"""The recorder keeps Python's full garbage collections out of episodes (they hold the GIL for ~0.1 s)."""
+"""The recorder keeps Python's full garbage collections out of episodes and away from the devices' threads
+(a full collection holds the GIL for 0.1-0.7 s with torch and lerobot loaded)."""
 
 import gc
+import weakref
 from types import SimpleNamespace
 
 from tasa_data.recorders.session import RecordingSession, SessionSettings
 
 
-def test_the_heap_is_collected_and_frozen_between_episodes():
+class _Node:
+    pass
+
+
+def _cycle() -> weakref.ref:
+    a, b = _Node(), _Node()
+    a.other, b.other = b, a  # a reference cycle only the collector can free
+    return weakref.ref(a)
+
+
+def test_an_episodes_cyclic_garbage_is_collected_at_the_next_boundary_and_the_heap_frozen():
     gc.unfreeze()
-    garbage = []
-    garbage.append(garbage)  # a reference cycle only the collector can free
-    del garbage
+    session = SimpleNamespace(settings=SessionSettings())
     try:
-        RecordingSession._settle_heap(SimpleNamespace(settings=SessionSettings()))
+        RecordingSession._settle_heap(session)  # the first boundary only freezes: no full collection
         frozen = gc.get_freeze_count()
         assert frozen > 0  # the episode's collections skip everything alive now
-        assert gc.garbage == []
-        # At the next episode boundary the old freeze is lifted first, so nothing stays frozen for two episodes.
-        RecordingSession._settle_heap(SimpleNamespace(settings=SessionSettings()))
-        assert gc.get_freeze_count() > 0
+        gc.disable()  # so that only the boundary collects (an automatic young collection could do it first)
+        try:
+            during_episode = _cycle()
+            assert during_episode() is not None
+            RecordingSession._settle_heap(session)
+            assert during_episode() is None  # collected at the boundary
+        finally:
+            gc.enable()
+        assert gc.get_freeze_count() >= frozen and gc.garbage == []
     finally:
         gc.unfreeze()
 

@@ -250,3 +250,152 @@ def test_xela_client_refuses_an_oversized_message_and_keeps_streaming():
     finally:
         stream.disconnect()
         server.close()
+
+
+def test_fake_and_sim_rigs_get_the_documented_watchdog():
+    """docs/simulation.md, docs/lerobot.md: the fake and simulated hands' PD watchdog is 0.25 s (a real one 15 ms)."""
+    from tasa_data.recorders.builtin_backends import FAKE_ALLEGRO_WATCHDOG_S
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
+
+    assert FAKE_ALLEGRO_WATCHDOG_S == 0.25
+    with Rig(RigConfig().with_backend("fake")) as rig:
+        assert rig.hand.config.watchdog_s == pytest.approx(0.25)
+    if sys.modules.get("mujoco") is not None or _importable("mujoco"):
+        from tasa_data.sim.rig import _SIM_WATCHDOG_S
+
+        assert _SIM_WATCHDOG_S == 0.25
+
+
+def _importable(name: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(name) is not None
+
+
+# ----- ordinary mistakes: one line on stderr, exit 2, naming what to check (docs/reliability.md) -----
+def _one_line_error(capsys, rc: int, prog: str, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert rc == 2, f"exit {rc}, stderr:\n{err}"
+    assert "Traceback" not in err, err
+    errors = [line for line in err.splitlines() if line.startswith(f"{prog}: error:")]
+    assert len(errors) == 1, err
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+    return errors[0]
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory) -> Path:
+    from dataset_factory import Spec, make_dataset
+
+    root = tmp_path_factory.mktemp("bad_input") / "pencil"
+    make_dataset(root, "pencil", [Spec({"diameter": 0.7, "angle": -20}, source_id=1, length=4)] * 2)
+    return root
+
+
+@contextlib.contextmanager
+def _read_only(folder: Path):
+    """`folder` made read-only for this process: a read-only bind mount as root (chmod does not stop root), else
+    chmod. Skips where neither is possible."""
+    import os
+    import shutil
+    import stat
+    import subprocess
+
+    if os.geteuid() != 0:
+        modes = {p: p.stat().st_mode for p in [folder, *folder.rglob("*")]}
+        for p in modes:
+            p.chmod(stat.S_IMODE(modes[p]) & ~0o222)
+        try:
+            yield folder
+        finally:
+            for p, mode in modes.items():
+                p.chmod(stat.S_IMODE(mode))
+        return
+    mount = shutil.which("mount")
+    target = folder.with_name(folder.name + "_ro")
+    target.mkdir()
+    ok = mount and subprocess.run([mount, "--bind", str(folder), str(target)], capture_output=True).returncode == 0
+    if not ok:
+        target.rmdir()
+        pytest.skip("no read-only bind mount here (needs CAP_SYS_ADMIN)")
+    try:
+        if subprocess.run([mount, "-o", "remount,bind,ro", str(target)], capture_output=True).returncode != 0:
+            pytest.skip("cannot remount the bind mount read-only")
+        yield target
+    finally:
+        subprocess.run(["umount", str(target)], capture_output=True)
+        with contextlib.suppress(OSError):
+            target.rmdir()
+
+
+def test_tasa_record_root_that_is_a_file(tmp_path, capsys):
+    from tasa_data.recorders.record_cli import main
+
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    args = ["--rig=fake", "--headless=true", "--episode_s=0.3"]
+    _one_line_error(capsys, main([*args, f"--root={a_file}"]), "tasa-record", str(a_file), "is a file")
+    _one_line_error(capsys, main([*args, f"--root={a_file}/ds"]), "tasa-record", str(a_file), "is a file")
+    assert a_file.read_text() == "x"
+
+
+def test_read_only_root_refuses_writes_in_one_line_and_reads_work(small_dataset, tmp_path, capsys):
+    import shutil
+
+    from tasa_data.datasets.cli import main
+    from tasa_data.recorders.record_cli import main as record
+
+    src = tmp_path / "pencil"
+    shutil.copytree(small_dataset, src)
+    with _read_only(src) as root:
+        with pytest.raises(OSError):
+            (root / "probe").write_text("x")
+        for argv in (
+            ["delete-episodes", f"--root={root}", "--episodes=[0]"],
+            ["relabel", f"--root={root}", "--episodes=[0]", "--set_outcome=success"],
+            ["relabel", f"--root={root}", "--episodes=[0]", "--set_condition.angle=0"],
+            ["repair", f"--root={root}"],
+        ):
+            line = _one_line_error(capsys, main(argv), f"tasa-dataset {argv[0]}", str(root))
+            assert "read-only" in line or "permission denied" in line, line
+        rc = record(["--rig=fake", "--task=pencil", "--condition.diameter=0.7", "--condition.angle=-20",
+                     f"--root={root}", "--headless=true", "--episode_s=0.3"])  # fmt: skip
+        line = _one_line_error(capsys, rc, "tasa-record", str(root))
+        assert "read-only" in line or "permission denied" in line, line
+        # reading commands work where the dataset is
+        assert main(["info", f"--root={root}"]) == 0
+        assert main(["check", f"--root={root}"]) == 0
+        assert main(["coverage", f"--root={root}"]) == 0
+        assert main(["export", f"--root={root}", f"--output={tmp_path / 'x.npz'}"]) == 0
+        assert (tmp_path / "x.npz").is_file()
+        assert "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["select", "filter", "delete-episodes"])
+def test_unknown_task_in_a_query(small_dataset, tmp_path, capsys, command):
+    from tasa_data.datasets.cli import main
+
+    argv = [command, f"--root={small_dataset}", "--task=foo"]
+    if command != "delete-episodes":
+        argv.append(f"--output_root={tmp_path / 'out'}")
+    line = _one_line_error(capsys, main(argv), f"tasa-dataset {command}", "unknown task 'foo'; known: ")
+    assert "self_touch" in line and "pencil" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_check_and_repair_on_an_empty_dataset(tmp_path, capsys):
+    from tasa_data.datasets.check import check_dataset
+    from tasa_data.datasets.cli import main
+    from tasa_data.datasets.writer import DatasetWriter
+
+    root = tmp_path / "empty"
+    DatasetWriter(root, "pencil").open().close()
+    capsys.readouterr()
+    line = _one_line_error(capsys, main(["check", f"--root={root}"]), "tasa-dataset check", "has no episodes")
+    assert "tasa-dataset repair" not in line and "Offline" not in line
+    (problem,) = check_dataset(root).problems
+    assert "has no episodes" in problem
+    assert main(["repair", f"--root={root}"]) == 0
+    assert "has no episodes" in capsys.readouterr().out

@@ -1,11 +1,11 @@
-"""Simulated rig geometry: forward kinematics, Jacobians, taxels and the contact model."""
+"""Simulated rig geometry: forward kinematics, Jacobians, taxels and the taxel kernel (the contact is MuJoCo's)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from tasa_data.hand import DEFAULT_PROFILE, FOUR_FINGER_PROFILE, HandProfile
-from tasa_data.sim.contact import ContactModel, closest_points_segments
+from tasa_data.sim.contact import TaxelKernel, closest_points_segments
 from tasa_data.sim.kinematics import TIP_RADIUS_M, HandKinematics
 from tasa_data.sim.operator import pinch_library, project_to_separation, separation
 from tasa_data.sim.presets import DEFAULT_PRESET
@@ -110,25 +110,22 @@ def test_taxels_follow_the_profile_layout_on_the_tip_surface():
     assert other.taxel_local.shape == (30, 3)
 
 
-def test_contact_forces_only_when_tips_touch():
-    model = ContactModel(KIN, DEFAULT_PRESET)
-    lib = pinch_library(DEFAULT_PROFILE, DEFAULT_PRESET)[(IDX, THB)][:8]
-    apart, _ = project_to_separation(KIN, lib, IDX, THB, 0.01)
-    pressed, _ = project_to_separation(KIN, lib, IDX, THB, -0.0015)
-    zero = np.zeros_like(apart)
-    free = model.evaluate(KIN.fk(apart), zero)
-    assert not free.in_contact.any()
-    assert np.all(free.tau == 0) and np.all(free.taxel_force == 0)
-    hit = model.evaluate(KIN.fk(pressed), zero)
-    assert hit.in_contact.all()
-    fn_expected = DEFAULT_PRESET.k_hertz * 0.0015**1.5
-    np.testing.assert_allclose(hit.normal_force, fn_expected, rtol=0.05)
-    # Pads face each other in the library's pinches: the taxels read compression (z > 0), not tension.
-    z = hit.taxel_force[..., 2]
-    assert np.all(z >= -1e-12) and np.all(z.sum(axis=-1) > 0.2 * fn_expected)
-    # The contact torque pushes the tips apart.
-    _, grad = separation(KIN, pressed, IDX, THB)
-    assert np.all(np.einsum("bj,bj->b", grad, hit.tau) > 0)
+def test_taxel_kernel_reads_a_pad_load_as_compression_and_ignores_the_back():
+    # The world's contact is MuJoCo's now (tests/test_mujoco_contact.py); what stays here is the kernel that
+    # spreads a contact load over the taxels.
+    kernel = TaxelKernel(DEFAULT_PRESET)
+    st = KIN.fk(DEFAULT_PROFILE.home_pose)
+    taxels = KIN.taxels(st)
+    pos, normal = taxels[0][:, IDX], taxels[1][:, IDX]
+    centre = pos.mean(axis=1)
+    outward = normal.mean(axis=1)
+    outward /= np.linalg.norm(outward, axis=-1, keepdims=True)
+    force = -1.0 * outward  # 1 N pressing into the pad
+    load = kernel.taxel_load(taxels, IDX, centre, force, outward)
+    assert load.shape == (1, DEFAULT_PROFILE.taxels_per_tip, 3)
+    assert np.all(load[..., 2] >= -1e-12) and load[..., 2].sum() == pytest.approx(1.0, rel=0.5)
+    back = kernel.taxel_load(taxels, IDX, st.tip_pos[:, IDX] - TIP_RADIUS_M * outward, force, -outward)
+    assert np.abs(back).sum() < 1e-3 * np.abs(load).sum()
 
 
 def test_four_finger_profile_has_every_tip():

@@ -1,81 +1,105 @@
-"""Object tasks in simulation: scripted demonstrations succeed in training conditions, less in hard ones."""
+"""Object tasks on MuJoCo: the expert acts on the world's state, DART labels, failure labels, perceivable conditions.
+
+The world's own physics (held, slipped, dropped; each success predicate) is tested in tests/test_mujoco_objects.py.
+"""
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from tasa_data.datasets.tasks import get_task
-from tasa_data.sim.generate import generate_batch
-from tasa_data.sim.objects import trial_parameters
-from tasa_data.sim.presets import DEFAULT_PRESET
+from tasa_data.hand import DEFAULT_PROFILE
+from tasa_data.sim.generate import generate_batch, generate_episode, generator_params
+from tasa_data.sim.presets import get_preset
+
+P = DEFAULT_PROFILE
 
 
-def _rates(task, conditions, trials, seed=1000):
-    conds = [c for c in conditions for _ in range(trials)]
-    eps = generate_batch(task, list(range(seed, seed + len(conds))), conds)
+def _train_cells(task: str) -> list[dict]:
     spec = get_task(task)
-    rates: dict[str, list[bool]] = {}
-    for e in eps:
-        rates.setdefault(spec.condition_label(e.condition), []).append(e.success)
-        assert e.ground_truth["external_contact"][5].all()  # the object is pinched from the start
-        assert np.abs(e.ground_truth["external_force"]).sum() > 0
-    return {k: float(np.mean(v)) for k, v in rates.items()}, eps
+    return [c for c in spec.conditions() if spec.split(c) == "train"]
 
 
-def _mean(rates, spec, pred):
-    vals = [r for label, r in rates.items() if pred(dict(kv.split("=") for kv in label.split()))]
-    return float(np.mean(vals))
+def test_dart_labels_are_the_experts_commands():
+    """The recorded action is the expert's clean command; the executed target (ground truth) is it plus noise."""
+    from tasa_data.sim.expert import DartNoise, Expert
+    from tasa_data.sim.world import World
+
+    cond, seed, steps = {"diameter": 1.3, "angle": 0}, 7, 8
+    frames, gt = generate_episode("pencil", cond, seed=seed, steps=steps)
+    # Replay the same trial by hand: the same world, expert and noise stream.
+    world = World(1, task="pencil", conditions=[cond], seeds=[seed], params=generator_params())
+    p = world.preset
+    expert = Expert(world.worlds[0])
+    noise = DartNoise(world.rngs["dart"][0], P.n_joints, p.dart_sigma_rad, p.dart_tau_s, 1.0 / p.command_hz)
+    per_cmd = round(1.0 / (p.command_hz * p.dt_s))
+    cmds_per_tick = round(p.command_hz / 10.0)
+    label = executed = world.q_cmd[0]
+    labels, executed_seen = [], []
+    for _ in range(steps):
+        labels.append(label)
+        executed_seen.append(executed)
+        for _ in range(cmds_per_tick):
+            label = expert.command()
+            executed = P.clip_to_limits(label + noise.sample())
+            world.step(executed, world_steps=per_cmd)
+    np.testing.assert_allclose(frames["action"], np.asarray(labels, dtype=np.float32), atol=1e-6)
+    np.testing.assert_allclose(gt["executed_action"], np.asarray(executed_seen, dtype=np.float32), atol=1e-6)
+    # The executed targets were perturbed: they are not the labels.
+    gap = np.abs(gt["executed_action"][1:] - frames["action"][1:])
+    assert gap.max() > 0.3 * p.dart_sigma_rad
+    # Without DART the label is the target in force.
+    f0, g0 = generate_episode("pencil", cond, seed=seed, steps=steps, dart=False)
+    np.testing.assert_array_equal(f0["action"], g0["executed_action"])
 
 
-@pytest.mark.e2e
-def test_pencil_demos_succeed_in_training_and_less_with_thin_leads_at_large_angles():
-    spec = get_task("pencil")
-    train = [c for c in spec.conditions() if spec.split(c) == "train"]
-    hard_test = [{"diameter": 0.9, "angle": -20}, {"diameter": 0.9, "angle": 20}]
-    rates, _ = _rates("pencil", train, 3)
-    hard, _ = _rates("pencil", hard_test, 6, seed=2000)
-    train_rate = float(np.mean(list(rates.values())))
-    hard_rate = float(np.mean(list(hard.values())))
-    print(f"pencil: train {train_rate:.2f}, hard test (0.9 mm at +-20 deg) {hard_rate:.2f}", rates, hard)
-    assert train_rate >= 0.6
-    assert hard_rate < train_rate - 0.1
-    # Thick leads beat thin ones across the training angles.
-    assert _mean(rates, spec, lambda c: c["diameter"] == "2.0") > _mean(rates, spec, lambda c: c["diameter"] == "0.7")
+def test_failed_demonstrations_are_labelled_failures(tmp_path):
+    from tasa_data.datasets.sidecar import read_episodes
+    from tasa_data.sim.generate import write_dataset
 
-
-@pytest.mark.e2e
-def test_coin_demos_succeed_mostly_and_the_left_slot_is_harder():
-    spec = get_task("coin")
-    rates, eps = _rates("coin", list(spec.conditions()), 4)
-    train_rate = np.mean([r for label, r in rates.items() if "middle" not in label])
-    print(f"coin: train {train_rate:.2f}", rates)
-    assert train_rate >= 0.6
-    assert _mean(rates, spec, lambda c: c["slot"] == "left") < _mean(rates, spec, lambda c: c["slot"] == "right")
-    # A failed trial's coin never got to depth; a success went in at least the required depth.
-    assert any(e.success for e in eps) and not all(e.success for e in eps)
-
-
-@pytest.mark.e2e
-def test_clip_demos_succeed_mostly_and_the_front_is_hardest():
-    spec = get_task("clip")
-    rates, _ = _rates("clip", list(spec.conditions()), 4)
-    train_rate = np.mean([r for label, r in rates.items() if "middle" not in label])
-    print(f"clip: train {train_rate:.2f}", rates)
-    assert train_rate >= 0.6
-    assert _mean(rates, spec, lambda c: c["position"] == "front") <= _mean(
-        rates, spec, lambda c: c["position"] == "back"
+    idle = dataclasses.replace(get_preset("default"), expert_speed_m_s=0.0)  # an expert that never inserts
+    write_dataset(
+        tmp_path / "coin", "coin", 1, steps=10, seed=3, preset=idle, condition={"coin": "1yen", "slot": "left"}
     )
+    (rec,) = read_episodes(tmp_path / "coin")
+    assert rec.outcome == "failure" and rec.split == "train"
 
 
-def test_trial_parameters_follow_the_catalogue():
-    p = trial_parameters("pencil", {"diameter": 0.7, "angle": -20}, DEFAULT_PRESET)
-    assert p["thickness"] == pytest.approx(0.0007) and p["c_s"] == pytest.approx((0.003 - 0.0007) / 2)
-    thin = trial_parameters("pencil", {"diameter": 0.7, "angle": 0}, DEFAULT_PRESET)
-    thick = trial_parameters("pencil", {"diameter": 2.0, "angle": 0}, DEFAULT_PRESET)
-    assert thin["f_break"] < thick["f_break"] and thin["grasp_sigma"] > thick["grasp_sigma"]
-    big = trial_parameters("coin", {"coin": "500yen", "slot": "left"}, DEFAULT_PRESET)
-    small = trial_parameters("coin", {"coin": "1yen", "slot": "left"}, DEFAULT_PRESET)
-    assert big["c_s"] < small["c_s"] and big["c_n"] < small["c_n"]
-    with pytest.raises(ValueError, match="no object"):
-        trial_parameters("self_touch", {}, DEFAULT_PRESET)
-    with pytest.raises(ValueError, match="diameter"):
-        trial_parameters("pencil", {"diameter": 0.8, "angle": 0}, DEFAULT_PRESET)
+@pytest.mark.e2e
+@pytest.mark.parametrize("task", ["pencil", "coin", "clip"])
+def test_expert_succeeds_on_the_training_cells(task):
+    """One DART demonstration per training cell (the full >= 10 trials per cell figure is in docs/simulation.md)."""
+    cells = _train_cells(task)
+    eps = generate_batch(task, list(range(500, 500 + len(cells))), cells, steps=80)
+    wins = [bool(e.success) for e in eps]
+    print(
+        task,
+        f"{sum(wins)}/{len(wins)}",
+        [get_task(task).condition_label(e.condition) for e, w in zip(eps, wins) if not w],
+    )
+    assert sum(wins) >= 0.8 * len(wins)
+    for e in eps:
+        assert e.ground_truth["external_contact"][0].all()  # the object is pinched from the start
+        assert np.abs(e.ground_truth["external_force"]).sum() > 0
+
+
+def _angle_probe_data(seeds: range):
+    cells = _train_cells("pencil")
+    conds = [c for c in cells for _ in seeds]
+    all_seeds = [s for _ in cells for s in seeds]
+    eps = generate_batch("pencil", all_seeds, conds, steps=20)
+    return [(e.frames, e.ground_truth) for e in eps], [c["angle"] for c in conds], all_seeds
+
+
+@pytest.mark.e2e
+def test_pencil_angle_is_perceivable_from_the_first_two_seconds():
+    """A logistic-regression probe on 2 s of tactile and joints tells the pencil angle apart (held-out seeds)."""
+    from tasa_data.sim.learnability import perceivability
+
+    pairs, angles, seeds = _angle_probe_data(range(4))
+    acc = perceivability(pairs, angles, groups=seeds)
+    acc_tactile = perceivability(pairs, angles, groups=seeds, joints=False)
+    acc_start = perceivability(pairs, angles, groups=seeds, seconds=0.1)  # the first frame only
+    print(f"pencil angle probe: tactile+joints {acc:.2f}, tactile only {acc_tactile:.2f}, first frame {acc_start:.2f}")
+    assert acc >= 0.8

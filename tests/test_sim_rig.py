@@ -1,4 +1,4 @@
-"""The simulated rig behind the three fakes: the real drivers see a moving leader, a hand in contact, taxels."""
+"""The simulated rig behind the three fakes: the real drivers see a moving leader, a MuJoCo hand in contact, taxels."""
 
 import time
 
@@ -54,6 +54,14 @@ def test_real_drivers_run_against_the_simulated_rig():
             assert gt["self_force"].shape == (P.n_tactile,) and gt["contact"].shape == (P.n_tips,)
             assert gt["timestamp_ns"] > 0
             assert rig.success() is None
+            # One integrator: the hand reports MuJoCo's joints (the world steps under the driver's PWM torques).
+            assert rig.allegro._dyn is not None
+            with rig.allegro._lock, rig._lock:  # the hand thread's order: its lock, then the world's
+                np.testing.assert_allclose(rig.allegro._q[list(P.active_joint_indices)], rig.world.q, atol=1e-12)
+            stats = rig.stats()
+            assert stats["sim_s"] > 0.5 * stats["wall_s"]  # the world keeps up with the hand's clock
+            print("SimRig", {k: round(v, 2) for k, v in stats.items()})
+            assert stats["realtime_factor"] > 3.0  # simulated seconds per CPU second of the world
             rig.set_operator_enabled(False)
             time.sleep(0.1)
             held = leader.follower_targets()[0]

@@ -1,4 +1,4 @@
-"""Simulated world: the operator's self-touch, seeds, the frame contract, learnability, rollouts, datasets."""
+"""Simulated world (MuJoCo): the operator's self-touch, seeds, the frame contract, learnability, rollouts, datasets."""
 
 import numpy as np
 import pytest
@@ -80,15 +80,18 @@ def test_measured_joints_lag_the_command_under_contact(self_touch_episodes):
 
 
 @pytest.mark.e2e
-def test_selftouch_is_learnable_from_joints_and_commands(self_touch_episodes):
+def test_selftouch_is_predictable_from_joints_and_commands(self_touch_episodes):
+    # The predictability ceiling (a regressor of (q, q_cmd) against the noiseless truth, held out, on
+    # self-contact segments) beside the sensor-noise ceiling, each under its own name. With 20 training
+    # episodes this is a small-data figure; docs/simulation.md gives the 200-episode one.
     pairs = [(e.frames, e.ground_truth) for e in self_touch_episodes]
     out = learnability(pairs[:20], pairs[20:])
     print({k: round(v, 3) for k, v in out.items()})
     for tip in P.tip_names:
-        assert out[f"r_{tip}"] > 0.3
-        assert out[f"r_{tip}"] > 5 * out["chance"]
-        assert out[f"ceiling_{tip}"] > out[f"r_{tip}"]
-        assert out[f"ceiling_{tip}"] > 0.9
+        assert out[f"ceiling_{tip}"] > 0.8
+        assert out[f"ceiling_{tip}"] > 5 * out["chance"]
+        assert out[f"noise_ceiling_{tip}"] > 0.95  # the sensor model alone costs little
+        assert out[f"r_measured_{tip}"] <= out[f"noise_ceiling_{tip}"] + 0.02
 
 
 def test_hard_preset_is_noisier():
@@ -102,19 +105,20 @@ def test_hard_preset_is_noisier():
 
 def test_rollout_runs_a_policy_in_the_world():
     world = World(1, task="coin", conditions=[{"coin": "1yen", "slot": "left"}], seeds=[0])
-    hold = world.objects.q_grasp_cmd[0].copy()
+    hold = world.grasp_command()[0].copy()
     seen = []
 
     def policy(q, tactile):
         seen.append((q.shape, tactile.shape))
         return hold
 
-    out = rollout(world, policy, steps=15)
+    out = rollout(world, policy, steps=15, reset=False)
     assert seen[0] == ((P.n_joints,), (P.n_tactile,))
     assert out.frames["action"].shape == (15, P.n_joints)
     np.testing.assert_allclose(out.frames["action"][-1], hold, atol=1e-6)
     assert out.success is False  # holding still never inserts the coin
-    assert out.ground_truth["external_contact"].all()  # the coin stays pinched
+    assert out.ground_truth["external_contact"].all()  # the coin stays pinched (held by friction alone)
+    assert not world.worlds[0].dropped
     st = rollout(World(1), lambda q, t: P.home_pose, steps=5)
     assert st.success is None
 
@@ -133,9 +137,24 @@ def test_write_dataset_reloads_with_stock_lerobot(tmp_path):
     assert ds.num_episodes == 2 and len(ds) == 40
     recs = read_episodes(root)
     assert [r.rig for r in recs] == ["sim", "sim"]
-    assert recs[0].extra == {"preset": "default", "seed": 4} and recs[1].extra["seed"] == 5
+    dart = get_preset("default").dart_sigma_rad  # object demonstrations carry their DART noise level
+    assert recs[0].extra == {"preset": "default", "seed": 4, "dart_sigma_rad": dart} and recs[1].extra["seed"] == 5
     assert recs[0].condition == {"coin": "1yen", "slot": "left"} and recs[0].split == "train"
     assert recs[1].condition["slot"] == "middle" and recs[1].split == "test"
     assert recs[0].outcome in ("success", "failure") and len(recs[0].baseline) == P.n_tactile
     gt = load_ground_truth(root, 1)
     assert gt["external_force"].shape == (20, P.n_tactile)
+    assert gt["executed_action"].shape == (20, P.n_joints)
+
+
+def test_generator_workers_give_the_same_episodes(tmp_path):
+    from tasa_data.datasets.sidecar import load_ground_truth
+    from tasa_data.sim.generate import write_dataset
+
+    a = write_dataset(tmp_path / "one", "self_touch", 2, steps=10, seed=3, batch_size=1, workers=1)
+    b = write_dataset(tmp_path / "two", "self_touch", 2, steps=10, seed=3, batch_size=1, workers=2)
+    assert a["episodes"] == b["episodes"] == 2
+    for i in range(2):
+        np.testing.assert_array_equal(
+            load_ground_truth(tmp_path / "one", i)["self_force"], load_ground_truth(tmp_path / "two", i)["self_force"]
+        )

@@ -123,6 +123,7 @@ def test_stock_lerobot_train_trains_the_plugin_and_its_checkpoint_loads(dataset,
     policy = get_policy_class(cfg.type).from_pretrained(ckpt)
     assert isinstance(policy, TasaSelftouchPolicy)
     assert sum(p.numel() for p in policy.parameters()) == 29_884
-    # The command pairing reached the policy as two action frames, and s_hat has the tactile size.
-    s_hat = policy.select_action({"observation.state": torch.zeros(1, 8), "action": torch.zeros(1, 2, 8)})
+    # pairing=prev reads the frame's own action (one frame, no lookup); s_hat has the tactile size.
+    assert policy.config.action_delta_indices is None
+    s_hat = policy.select_action({"observation.state": torch.zeros(1, 8), "action": torch.zeros(1, 8)})
     assert s_hat.shape == (1, 180)

@@ -125,8 +125,8 @@ def _kill_at(monkeypatch, step: int):
     return calls
 
 
-# Publications in write_episode with a new task and ground truth: journal, data, tasks, episodes metadata,
-# stats, info, ground truth; step 0 kills at the sidecar append after all of them.
+# Publications in write_episode with a new task and ground truth: journal, tasks, episodes metadata, stats,
+# info, data (the commit point), ground truth; step 0 kills at the sidecar append after all of them.
 @pytest.mark.parametrize("step", [1, 2, 3, 4, 5, 6, 7, 0])
 def test_kill_at_any_point_loses_at_most_the_episode_in_progress(tmp_path, monkeypatch, step):
     root = tmp_path / "ds"
@@ -254,10 +254,11 @@ def test_tasa_dataset_info_check_and_repair(tmp_path, capsys):
     assert "OK" in capsys.readouterr().out
 
     records = sidecar.read_episodes(root)
-    records[1].split = "train"  # disagrees with the catalogue
+    records[1].split = "train"  # disagrees with the catalogue: the recorded split is the truth, a warning
     sidecar.write_episodes(root, records)
-    assert dataset_main(["check", f"--root={root}"]) == 1
-    assert "episode 1: split 'train', the catalogue says 'test'" in capsys.readouterr().out
+    assert dataset_main(["check", f"--root={root}"]) == 0
+    out = capsys.readouterr().out
+    assert "OK" in out and "other than the catalogue's" in out
     assert dataset_main(["repair", f"--root={root}"]) == 0
     assert "nothing to repair" in capsys.readouterr().out
     assert dataset_main(["check", f"--root={tmp_path / 'missing'}"]) == 2

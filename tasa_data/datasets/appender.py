@@ -1,8 +1,10 @@
-"""The LeRobot v3.0 file appender: each episode as its own data and episodes-metadata parquet file (the latter
-is the commit point), its videos, then meta/tasks.parquet, stats.json and info.json, all published atomically."""
+"""The LeRobot v3.0 file appender: each episode as its own data and episodes-metadata parquet file and its
+videos, with meta/tasks.parquet, stats.json and info.json, each staged in `meta/tasa/staging/` and published
+atomically in PUBLISH_ORDER, in which every prefix loads correctly with stock lerobot or is refused by it."""
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -19,6 +21,18 @@ if TYPE_CHECKING:
     from lerobot.datasets.utils import DatasetInfo
 
 ROBOT_TYPE = "allegro_hand_v4"
+
+# What `LeRobotAppender.append` publishes, in this order (the journal file comes before all of them, the
+# sidecar record, ground truth and the journal's removal after). What stock LeRobotDataset sees after a kill
+# right after each step, with N episodes committed before:
+#   videos          an mp4 no episodes-metadata row names: ignored; N episodes, correct
+#   tasks.parquet   a new task string appended as the last row: the frames' task indices still hold; correct
+#   episodes meta   a row for episode N: beyond info.json's total_episodes, ignored; correct
+#   stats.json      statistics including episode N: frames and counts correct (repair rebuilds the statistics)
+#   info.json       announces N + 1 episodes but no frames of episode N exist: refused (stock lerobot looks
+#                   for the missing episode on the Hub and raises; check says so and names repair)
+#   data file       the commit point: N + 1 episodes, correct
+PUBLISH_ORDER = ("videos", "tasks.parquet", "episodes metadata", "stats.json", "info.json", "data file")
 
 # The episodes-metadata columns that say where an episode's rows are (its videos add `video_columns`).
 _LOCATION_COLUMNS = (
@@ -146,9 +160,9 @@ class LeRobotAppender:
         )
         ft = self.info.features[key]
         if not ft.get("info"):
-            # lerobot records the video's properties once, probed from the first episode's file.
+            # lerobot records the video's properties once, probed from the first episode's file; they reach
+            # meta/info.json with the episode's own info.json publication.
             ft["info"] = get_video_info(path, spec.encoder_config())
-            durable.atomic_write_json(self.root, self.root / "meta" / "info.json", self.info.to_dict())
         meta = {
             f"videos/{key}/chunk_index": chunk,
             f"videos/{key}/file_index": file,
@@ -180,8 +194,17 @@ class LeRobotAppender:
     def append(self, frames: Mapping[str, NDArray[Any]], task_string: str) -> int:
         """Append one episode (arrays of the dataset's features, and its task string); returns its index.
 
-        When this returns the episode is committed and meta/ agrees with it.
+        When this returns the episode is committed and meta/ agrees with it. When it raises (a full disk), the
+        appender forgets the episode: the next append writes the same files again, in the same order.
         """
+        saved = copy.deepcopy(self.info)
+        try:
+            return self._append(frames, task_string)
+        except BaseException:
+            self.info = saved
+            raise
+
+    def _append(self, frames: Mapping[str, NDArray[Any]], task_string: str) -> int:
         import datasets
         import pandas as pd
         import pyarrow as pa
@@ -223,24 +246,28 @@ class LeRobotAppender:
         ep_ds = datasets.Dataset.from_dict({k: buf[k] for k in hf_features}, features=hf_features, split="train")
         table = ep_ds.with_format("arrow")[:]
         data_path = root / self.info.data_path.format(chunk_index=dc, file_index=df)
-        data_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = durable.staging_path(root, data_path)
-        pq.write_table(table, tmp, compression="snappy", use_dictionary=True)
-        durable.publish(tmp, data_path)
+        data_tmp = durable.staging_path(root, data_path)
+        pq.write_table(table, data_tmp, compression="snappy", use_dictionary=True)
 
-        # Videos are encoded and published before the commit, so a committed episode always has its mp4.
+        # The publication order (see PUBLISH_ORDER): every prefix of it loads correctly with stock lerobot or is
+        # refused by it. Stock lerobot reads every data file it finds and counts its rows, while it takes the
+        # episode count from info.json; so the data file goes last, once info.json announces its episode (a
+        # dataset whose info.json announces an episode with no data is refused by stock lerobot, which then
+        # looks for the missing episode on the Hub).
+        # Videos first: nothing reads an mp4 that no episodes-metadata row names yet.
         video_meta: dict[str, Any] = {}
         for key in self.video_keys:
             meta, ep_stats[key] = self._append_video(key, np.asarray(frames[key]))
             video_meta.update(meta)
 
-        if new_task:
+        if new_task:  # a row added at the end: the task indices of the frames already there stay right
             tasks_path = root / DEFAULT_TASKS_PATH
             tmp = durable.staging_path(root, tasks_path)
             tasks.to_parquet(tmp)
             durable.publish(tmp, tasks_path)
 
-        # The episodes-metadata row, in the column order and value types lerobot's own writer produces.
+        # The episodes-metadata row, in the column order and value types lerobot's own writer produces. Stock
+        # lerobot ignores a row beyond info.json's total_episodes.
         ep_dict: dict[str, Any] = {
             "episode_index": episode_index,
             "tasks": [task_string],
@@ -256,10 +283,9 @@ class LeRobotAppender:
         ep_dict["meta/episodes/file_index"] = mf
         columns = {k: [v.tolist() if isinstance(v, np.ndarray) else v] for k, v in ep_dict.items()}
         meta_path = root / DEFAULT_EPISODES_PATH.format(chunk_index=mc, file_index=mf)
-        meta_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = durable.staging_path(root, meta_path)
         pq.write_table(pa.Table.from_pydict(columns), tmp, compression="snappy", use_dictionary=True)
-        durable.publish(tmp, meta_path)  # commit point: from here the episode is part of the dataset
+        durable.publish(tmp, meta_path)
 
         stats = aggregate_stats([self.stats, ep_stats]) if self.stats is not None else ep_stats
         durable.atomic_write_json(root, root / "meta" / "stats.json", serialize_dict(stats))
@@ -267,7 +293,10 @@ class LeRobotAppender:
         self.info.total_frames += length
         self.info.total_tasks = len(tasks)
         self.info.splits = {"train": f"0:{self.info.total_episodes}"}
+        # From here until the data file is in place stock lerobot refuses the dataset (an announced episode
+        # without frames); repair takes the episode out again and the journal replays it.
         durable.atomic_write_json(root, root / "meta" / "info.json", self.info.to_dict())
+        durable.publish(data_tmp, data_path)  # commit point: from here the episode is part of the dataset
 
         self.stats, self.tasks = stats, tasks
         self.last = {k: ep_dict[k] for k in location_columns(self.video_keys)}

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tasa_data.datasets import sidecar
+from tasa_data.datasets.durable import STAGING_DIR
 from tasa_data.hand import DEFAULT_PROFILE, PROFILES, HandProfile
 
 if TYPE_CHECKING:
@@ -201,6 +202,7 @@ def copy_sidecar_extras(src: Path, dst: Path, mapping: dict[int, int], keep_quar
     out = dst / sidecar.SIDECAR_DIR
     out.mkdir(parents=True, exist_ok=True)
     skip = {sidecar.EPISODES_FILE.name, WRITER_LOCK.name, WRITER_JOURNAL.name, GROUND_TRUTH.name, QUARANTINE.name}
+    skip.add(STAGING_DIR.name)  # a killed writer's staged files
     for item in folder.iterdir():
         if item.name in skip or item.name.startswith("."):
             continue
@@ -326,8 +328,16 @@ def _clean_sidecar_temp(root: Path) -> list[str]:
         except ValueError:
             continue
         if not _pid_alive(pid) or pid == os.getpid():
-            tmp.unlink(missing_ok=True)
-            done.append(f"removed the torn temporary file {tmp.name} (the sidecar itself was never half-written)")
+            # Quarantined, never deleted, as every leftover repair finds (docs/datasets.md).
+            dest = root / QUARANTINE / tmp.relative_to(root)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            if dest.exists():
+                dest = dest.with_name(f"{dest.name}.{uuid.uuid4().hex[:8]}")
+            with contextlib.suppress(FileNotFoundError):
+                os.replace(tmp, dest)
+            done.append(
+                f"moved the torn temporary file {tmp.name} to {QUARANTINE} (the sidecar itself was never half-written)"
+            )
     return done
 
 

@@ -4,7 +4,10 @@
 features against the hand profile's contract, the fps, one sidecar record per episode with the right
 length and a catalogue condition (a split other than the catalogue's is a warning: the recorded split is
 the truth), monotonic tick times, each camera's video (the mp4 exists, holds one frame per episode frame on
-the fps grid, and decodes), and that no crash journal is waiting. Each problem is one line naming what to check.
+the fps grid, and decodes). Before loading it looks at the files as stock lerobot reads them
+(`stock_view.crash_state_problems`): a crash state in which stock lerobot would load wrong frames or a wrong
+count, or refuse, fails; a waiting crash journal or a staged leftover that stock lerobot does not read is a
+warning. Each problem is one line naming what to check.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tasa_data.datasets import sidecar
+from tasa_data.datasets.stock_view import crash_state_problems
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, HandProfile, timing_key
 
@@ -66,12 +70,23 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
     if not (root / "meta" / "info.json").exists():
         report.problems.append(f"{root}: no meta/info.json: not a LeRobot dataset (check the path)")
         return report
+    # Crash states first, from the files as stock lerobot reads them: a state it misreads fails here, before the
+    # load below could read wrong frames (or look for the dataset on the Hub).
+    crash_problems, crash_warnings = crash_state_problems(root)
+    report.problems += crash_problems
+    report.warnings += crash_warnings
+    if crash_problems:
+        return report
+    if no_episodes(root):
+        report.problems.append(NO_EPISODES.format(root=root))
+        return report
     journal_dir = root / sidecar.JOURNAL_DIR
     pending = sorted(journal_dir.glob("episode_*.npz")) if journal_dir.is_dir() else []
-    if pending:
-        report.problems.append(
-            f"{len(pending)} journaled episode(s) not yet in the dataset (a recorder was killed): "
-            f"run `tasa-dataset repair --root {root}`"
+    journaled = {int(p.stem.split("_")[-1]) for p in pending if p.stem.split("_")[-1].isdigit()}
+    if pending:  # the committed episodes load correctly; the journaled one is not in the dataset yet
+        report.warnings.append(
+            f"{len(pending)} journaled episode(s) not yet completed in the dataset (a recorder was killed, or is "
+            f"saving): run `tasa-dataset repair --root {root}`"
         )
     for missing in _missing_videos(root):
         report.problems.append(f"{missing} is missing (a committed episode refers to it): check the videos/ folder")
@@ -82,8 +97,10 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
         report.episodes, report.frames = ds.num_episodes, ds.num_frames
         fps = ds.fps
         features = ds.features
-        ep_lengths = {int(e["episode_index"]): int(e["length"]) for e in ds.meta.episodes}
-        ep_rows = {int(e["episode_index"]): e for e in ds.meta.episodes}
+        # Rows beyond info.json's count (an interrupted save) are not part of the dataset stock lerobot loads.
+        episode_rows = [e for e in ds.meta.episodes if int(e["episode_index"]) < ds.num_episodes]
+        ep_lengths = {int(e["episode_index"]): int(e["length"]) for e in episode_rows}
+        ep_rows = {int(e["episode_index"]): e for e in episode_rows}
     except Exception as e:
         report.problems.append(
             f"stock LeRobotDataset does not load {root}: {type(e).__name__}: {str(e)[:300]}; "
@@ -127,6 +144,10 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
         records = []
     by_index = {r.episode_index: r for r in records}
     unrecorded = sorted(set(ep_lengths) - set(by_index))
+    completing = [i for i in unrecorded if i in journaled]  # committed, its record still in the journal
+    if completing:
+        report.warnings.append(f"episodes {completing[:10]} have their sidecar record in the journal still")
+        unrecorded = [i for i in unrecorded if i not in journaled]
     extra = sorted(set(by_index) - set(ep_lengths))
     if unrecorded and not sidecar.episodes_path(root).exists():
         report.problems.append(
@@ -189,6 +210,27 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
                 if np.any(cols[k] <= 0):
                     report.warnings.append(f"{k}: some frames have no sample time")
     return report
+
+
+NO_EPISODES = (
+    "{root} has no episodes (nothing recorded into it yet, or every episode deleted): "
+    "record into it with `tasa-record --root {root}`, or remove the folder"
+)
+
+
+def no_episodes(root: Path) -> bool:
+    """A dataset with no episodes at all: info.json says 0, and no data, episodes metadata or journal is left
+    (a crash state with committed files is not empty: check reports it and repair restores it)."""
+    try:
+        total = int(json.loads((root / "meta" / "info.json").read_text(encoding="utf-8")).get("total_episodes", -1))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return False
+    if total != 0:
+        return False
+    for folder in (root / "data", root / "meta" / "episodes", root / sidecar.JOURNAL_DIR):
+        if folder.is_dir() and any(p.is_file() for p in folder.rglob("*")):
+            return False
+    return True
 
 
 def _some(indices: list[int], limit: int = 10) -> str:

@@ -3,6 +3,7 @@
 tasa-dataset info --root data/pencil        episodes per task / condition / split, durations, sync figures
 tasa-dataset check --root data/pencil       loads with stock LeRobotDataset, validates contract + sidecar
 tasa-dataset repair --root data/pencil      after a crash: a loadable dataset from the journal
+tasa-dataset compact --root data/pencil     per-episode files into lerobot's chunked layout (crash-safe)
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from tasa_data.cli import CliError, run_subcommands
+from tasa_data.datasets.compact import COMMANDS as COMPACT_COMMANDS
 
 try:
     from tasa_data.datasets.manage_cli import COMMANDS as MANAGE_COMMANDS
@@ -79,22 +81,29 @@ def run_info(cfg: InfoConfig) -> int:
 
 
 def run_check(cfg: CheckConfig) -> int:
-    from tasa_data.datasets.check import check_dataset, format_report, report_json
+    from tasa_data.datasets.check import NO_EPISODES, check_dataset, format_report, no_episodes, report_json
 
-    report = check_dataset(_root(cfg.root), cfg.repo_id)
+    root = _root(cfg.root)
+    if no_episodes(root):
+        raise CliError(NO_EPISODES.format(root=root))
+    report = check_dataset(root, cfg.repo_id)
     print(report_json(report) if cfg.json else format_report(report))
     return 0 if report.ok else 1
 
 
 def run_repair(cfg: RepairConfig) -> int:
+    from tasa_data.datasets.check import no_episodes
     from tasa_data.datasets.errors import DatasetWriterError
     from tasa_data.datasets.repair import repair
 
+    root = _root(cfg.root)
     try:
-        report = repair(_root(cfg.root))
+        report = repair(root)
     except DatasetWriterError as e:
         raise CliError(str(e)) from None
     print(report)
+    if no_episodes(root):
+        print(f"{root} has no episodes: there is nothing to check or edit until tasa-record records into it")
     return 0
 
 
@@ -103,6 +112,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], int | None], str]] = {
     "check": (CheckConfig, run_check, "load with stock LeRobotDataset; validate contract and sidecar"),
     "repair": (RepairConfig, run_repair, "after a crash: restore a loadable dataset from the journal"),
     **MANAGE_COMMANDS,
+    **COMPACT_COMMANDS,
 }
 
 

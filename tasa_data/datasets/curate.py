@@ -34,7 +34,7 @@ from tasa_data.datasets.atomic import (
     repo_id_for,
     writer_lock,
 )
-from tasa_data.datasets.tasks import OUTCOMES, SPLITS, Task, UnknownConditionError, get_task
+from tasa_data.datasets.tasks import OUTCOMES, SPLITS, TASKS, Task, UnknownConditionError, get_task
 
 log = logging.getLogger(__name__)
 Report = Callable[[str], None]
@@ -80,6 +80,8 @@ def _parse_time(text: str, what: str) -> datetime:
 
 def match(records: list[sidecar.EpisodeRecord], query: EpisodeQuery, total_episodes: int) -> list[int]:
     """Indices of the episodes the query selects; errors name the bad criterion."""
+    if query.task is not None and query.task not in TASKS:
+        raise DatasetEditError(f"unknown task {query.task!r}; known: {', '.join(TASKS)}")
     if query.split is not None and query.split not in SPLITS:
         raise DatasetEditError(f"split={query.split!r}: expected one of {', '.join(SPLITS)}")
     if query.outcome is not None and query.outcome not in OUTCOMES:

@@ -17,10 +17,15 @@ from numpy.typing import NDArray
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.errors import DatasetBusyError
 
-# Staged files and folders start with this prefix (and the writer's pid); repair removes what a killed
-# session left. Every staging location is decided by the functions below.
+# Staged files and folders start with this prefix (and the writer's pid) and live in STAGING_DIR, inside the
+# dataset's own sidecar folder: on the same filesystem as the files they become (so the rename is atomic), and
+# outside every path stock lerobot reads (it globs `data/*/*.parquet` and `meta/episodes/*/*.parquet`, dot-files
+# included, and opens info.json, stats.json, tasks.parquet and the videos the episodes metadata names).
+# Every staging location is decided by the functions below.
 STAGING_PREFIX = ".tasa-tmp-"
-# Where repair looks for staged leftovers.
+STAGING_DIR = sidecar.SIDECAR_DIR / "staging"
+# Where repair looks for staged leftovers: STAGING_DIR, and the folders earlier versions staged in (beside the
+# published file), which a dataset written before the move may still hold.
 STAGING_AREAS = ("data", "meta", "videos")
 
 
@@ -29,32 +34,48 @@ def staging_name(name: str) -> str:
     return f"{STAGING_PREFIX}{os.getpid()}-{name}"
 
 
+def staging_dir(root: Path) -> Path:
+    """The dataset `root`'s staging folder (created when missing)."""
+    path = root / STAGING_DIR
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def staging_path(root: Path, path: Path) -> Path:
-    """Where a file bound for `path` (inside the dataset `root`) is written before it is published: beside it,
-    so that the rename stays in one folder."""
-    return path.with_name(staging_name(path.name))
+    """Where a file bound for `path` (inside the dataset `root`) is written before it is published: in the
+    staging folder, named after its whole path in the dataset (`data/chunk-000/file-002.parquet` is staged as
+    `.tasa-tmp-PID-data_chunk-000_file-002.parquet`), so no reader of the dataset ever sees it."""
+    try:
+        rel = path.relative_to(root).as_posix()
+    except ValueError:
+        rel = path.name
+    return staging_dir(root) / staging_name(rel.replace("/", "_"))
 
 
 def encoder_staging_dir(root: Path) -> Path:
     """The video encoder's working folder in the dataset `root` (removed after each episode)."""
-    return root / "videos" / staging_name("encode")
+    return staging_dir(root) / staging_name("encode")
 
 
 def staging_leftovers(root: Path) -> list[Path]:
-    """Staged files and encoder folders (of any session) under the dataset `root`; the quarantine is left out."""
-    quarantine = sidecar.QUARANTINE_DIR.as_posix()
+    """Staged files and encoder folders (of any session) under the dataset `root`, in the staging folder and
+    where earlier versions staged them; the quarantine is left out."""
+    quarantine = (root / sidecar.QUARANTINE_DIR).as_posix() + "/"
     found: list[Path] = []
     for sub in STAGING_AREAS:
         base = root / sub
         if base.is_dir():
-            found += [p for p in sorted(base.rglob(f"{STAGING_PREFIX}*")) if quarantine not in p.as_posix()]
-    return found
+            found += [p for p in sorted(base.rglob(f"{STAGING_PREFIX}*")) if not p.as_posix().startswith(quarantine)]
+    # A folder's contents go with it: list only the outermost staged paths.
+    return [p for p in found if not any(q in p.parents for q in found)]
 
 
 def publish(tmp: Path, path: Path) -> None:
-    """fsync a finished temporary file and rename it into place, so readers see all of it or nothing."""
+    """fsync a finished staged file and rename it into place (same filesystem), then fsync the folder that
+    received it, so readers see all of it or nothing and the new name survives a power cut."""
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
+    path.parent.mkdir(parents=True, exist_ok=True)
     os.replace(tmp, path)
     sidecar.fsync_dir(path.parent)
 

@@ -4,10 +4,11 @@ The lab's predictive-learning library (and plain numpy users) train on arrays sh
 with per-dimension min-max bounds stored beside them (shape [2, D]: row 0 the minimum, row 1 the maximum).
 `export_npz` writes one .npz with every feature of the dataset contract as [N, T, *shape], episodes shorter
 than the longest padded by repeating their last frame (`lengths` and `mask` say which steps are real), the
-bounds computed over real steps only, and the sidecar and dataset metadata as JSON text. Nothing in it needs
-pickle: it is written and read with `allow_pickle=False`. `npz_to_dataset` turns such a file back into a
-toolkit dataset, frame for frame. `read_frames` / `write_dataset` are the frame-level reader and writer the
-other dataset tools (resample, import) share.
+bounds computed over real steps only, the sidecar and dataset metadata as JSON text, and the simulated rig's
+ground truth (`ground_truth.<episode_index>.<name>`). Nothing in it needs pickle: it is written and read with
+`allow_pickle=False`. `import_npz` turns such a file back into a toolkit dataset, frame for frame.
+`read_frames` / `write_dataset` are the frame-level reader and writer the other dataset tools (resample,
+import) share.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ log = logging.getLogger(__name__)
 # Columns lerobot adds to every dataset; everything else in info.json's features is the toolkit's contract.
 LEROBOT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 NPZ_FORMAT = "tasa-npz-1"
+# An episode's ground truth array in an exported .npz: "ground_truth.<episode_index>.<name>".
+GROUND_TRUTH_PREFIX = "ground_truth."
 
 
 def contract_features(info: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -277,6 +280,9 @@ def export_npz(root: str | Path, output: str | Path, split: str | None = None, d
             )
         ),
     )
+    for i in chosen:  # the simulated rig's ground truth follows its episode (import puts it back)
+        for name, arr in sidecar.load_ground_truth(root, i).items():
+            payload[f"{GROUND_TRUTH_PREFIX}{i}.{name}"] = arr
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(f".{output.name}.tmp")
     with open(tmp, "wb") as f:
@@ -287,7 +293,7 @@ def export_npz(root: str | Path, output: str | Path, split: str | None = None, d
         len(chosen),
         int(mask.shape[1]),
         int(lengths.sum()),
-        {k: tuple(v.shape) for k, v in payload.items() if v.ndim},
+        {k: tuple(v.shape) for k, v in payload.items() if v.ndim and not k.startswith(GROUND_TRUTH_PREFIX)},
     )
 
 
@@ -309,9 +315,15 @@ def npz_episodes(data: dict[str, NDArray[Any]]) -> Iterator[tuple[EpisodeFrames,
     meta = json.loads(str(data["meta"]))
     records = sidecar.parse_episodes(str(data["sidecar"]), source="npz sidecar")
     by_index = {r.episode_index: r for r in records}
+    ground_truth: dict[int, dict[str, NDArray[Any]]] = {}
+    for key, arr in data.items():
+        if key.startswith(GROUND_TRUTH_PREFIX):
+            index, _, name = key[len(GROUND_TRUTH_PREFIX) :].partition(".")
+            if index.isdigit() and name:
+                ground_truth.setdefault(int(index), {})[name] = arr
     for i, (ep, length) in enumerate(zip(data["episode_index"], data["lengths"])):
         arrays = {k: np.ascontiguousarray(data[k][i, : int(length)]) for k in meta["features"]}
-        frames = EpisodeFrames(int(ep), str(data["task"][i]), arrays)
+        frames = EpisodeFrames(int(ep), str(data["task"][i]), arrays, ground_truth.get(int(ep), {}))
         record = by_index.get(int(ep)) or sidecar.EpisodeRecord(
             episode_index=int(ep), task=meta.get("task") or "unknown", rig="import"
         )

@@ -19,11 +19,20 @@ def _check_online(what: str) -> None:
 
 
 def push_dataset(root: str | Path, repo_id: str, private: bool = True) -> None:
-    """Upload a local toolkit dataset (data, LeRobot metadata and the meta/tasa sidecar) to `repo_id`."""
+    """Upload a local toolkit dataset (data, LeRobot metadata and the meta/tasa sidecar) to `repo_id`, compacted
+    first (`compact.compact_dataset`: lerobot's chunked layout)."""
     if not repo_id or repo_id.startswith("local/"):
         raise HubPushError(f"--push_to_hub needs a Hub repo id (user/name), got {repo_id!r}: set --repo_id")
     _check_online(f"dataset {repo_id}")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from tasa_data.datasets.atomic import DatasetEditError
+    from tasa_data.datasets.compact import compact_dataset
+
+    try:  # the Hub gets lerobot's chunked layout, not thousands of per-episode files
+        compact_dataset(root, report=log.info)
+    except DatasetEditError as e:
+        raise HubPushError(f"{root} could not be compacted before the push: {e}") from None
 
     log.info("pushing dataset %s from %s to the Hugging Face Hub (private=%s)", repo_id, root, private)
     LeRobotDataset(repo_id, root=root).push_to_hub(private=private)

@@ -57,7 +57,8 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
     )
     sync = _SyncTotals()
     rigs: dict[str, int] = defaultdict(int)
-    faulted = 0
+    faulted = degraded = 0
+    ages: list[dict[str, Any]] = []
     for r in records:
         label = " ".join(f"{k}={v}" for k, v in r.condition.items()) or "none"
         g = groups[(r.task, label, r.split)]
@@ -66,7 +67,9 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         g["outcomes"][r.outcome] += 1
         rigs[r.rig] += 1
         faulted += "fault" in r.extra
+        degraded += "degraded" in r.extra
         sync.add(r.sync or {})
+        ages.append(_episode_ages(r))
     cameras = []
     for key, ft in (info.get("features") or {}).items():
         if isinstance(ft, dict) and ft.get("dtype") == "video":
@@ -92,6 +95,8 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         "sidecar_records": len(records),
         "rigs": dict(rigs),
         "faulted_kept": faulted,
+        "degraded_kept": degraded,
+        "episode_ages": ages,
         "groups": [
             {
                 "task": task,
@@ -106,6 +111,18 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
         ],
         "sync": sync.to_dict(),
         "coverage": coverage_text(root),
+    }
+
+
+def _episode_ages(r: sidecar.EpisodeRecord) -> dict[str, Any]:
+    """One episode's sample age p99 and stale share per stream (from its sync figures), and the quality verdict."""
+    s = r.sync or {}
+    ticks = int(s.get("ticks", 0)) or 1
+    return {
+        "episode": r.episode_index,
+        "age_ms_p99": {k: float((v or {}).get("p99", 0.0)) for k, v in (s.get("age_ms") or {}).items()},
+        "stale_pct": {k: round(100.0 * int(v) / ticks, 1) for k, v in (s.get("stale") or {}).items()},
+        "degraded": bool((s.get("quality") or {}).get("degraded")) or "degraded" in r.extra,
     }
 
 
@@ -145,12 +162,23 @@ def format_info(d: dict[str, Any]) -> str:
         f"  sync: {s['ticks']} ticks, {s['late_ticks']} late, {s['missed_ticks']} missed, "
         f"worst episode p99 lateness {s['lateness_ms_p99_max']:.2f} ms, stale samples: {stale}"
     )
+    ages = [e for e in d.get("episode_ages") or [] if e["age_ms_p99"]]  # generated episodes have none
+    streams = sorted({k for e in ages for k in e["age_ms_p99"]})
+    if streams:
+        lines.append("  sample age p99 per recorded episode (ms; stale share in brackets):")
+        for e in ages:
+            cells = " ".join(
+                f"{k} {e['age_ms_p99'].get(k, 0.0):.1f} ({e['stale_pct'].get(k, 0.0):g} %)" for k in streams
+            )
+            lines.append(f"    episode {e['episode']:>4}: {cells}{'  DEGRADED' if e['degraded'] else ''}")
     if d["sidecar_records"] != d["episodes"]:
         lines.append(
             f"  warning: {d['sidecar_records']} sidecar records for {d['episodes']} episodes: run tasa-dataset check"
         )
     if d["faulted_kept"]:
         lines.append(f"  {d['faulted_kept']} faulted episodes kept (extra.fault in the sidecar)")
+    if d.get("degraded_kept"):
+        lines.append(f"  {d['degraded_kept']} degraded episodes kept (extra.degraded, sync.quality in the sidecar)")
     if d.get("coverage"):
         lines.append("  coverage against the paper's protocol:")
         lines.extend("    " + line for line in d["coverage"].splitlines())

@@ -1,9 +1,10 @@
 """A toolkit dataset read straight from its parquet files into numpy arrays once, episodes kept whole.
 
 Training, evaluation and export need every frame of a split as a few dense arrays, not item by item:
-`load_episodes(root, split="train")` reads the data files with pyarrow (about 0.5 s for 80k frames), keeps
-frames in episode order, and selects episodes by the split recorded in the sidecar. numpy only (no torch,
-no lerobot), so numpy users and light tools can use it.
+`load_episodes(root, split="train")` reads only the columns it needs from every data file in one pyarrow
+dataset scan (figures in docs/datasets.md: well under 0.5 s for a compacted 80k-frame dataset), keeps frames
+in episode order, and selects episodes by the split recorded in the sidecar. numpy only (no torch, no
+lerobot), so numpy users and light tools can use it.
 """
 
 from __future__ import annotations
@@ -109,29 +110,40 @@ class EpisodeArrays:
 
 
 def _fixed_list_to_array(column: pa.Array | pa.ChunkedArray, name: str, path: Path) -> NDArray[Any]:
-    """A parquet list column of equal-length float rows as a (rows, dim) float32 array, without Python loops."""
+    """A parquet list column of equal-length rows as a (rows, dim) array, without Python loops over rows.
+
+    The values of each chunk (one per file or row group) are viewed without a copy and copied once into the
+    result, so a column costs one pass over its bytes whatever the number of files.
+    """
     import pyarrow as pa
 
-    col = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    n = len(col)
+    chunks = list(column.chunks) if isinstance(column, pa.ChunkedArray) else [column]
+    chunks = [c for c in chunks if len(c)]
+    n = sum(len(c) for c in chunks)
     if n == 0:
         return np.zeros((0, 0), dtype=np.float32)
-    if pa.types.is_fixed_size_list(col.type):
-        dim = col.type.list_size
-        values = col.flatten()
-    elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
-        offsets = col.offsets.to_numpy()
-        lens = np.diff(offsets)
-        dim = int(lens[0])
-        if not np.all(lens == dim):
-            raise DatasetLoadError(f"{path}: column {name!r} has rows of different lengths (expected all {dim})")
-        values = col.flatten()
-    else:
+    typ = chunks[0].type
+    if not (pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ) or pa.types.is_large_list(typ)):
         # A one-value feature may be stored as a plain scalar column.
-        scalars: NDArray[Any] = col.to_numpy(zero_copy_only=False)
+        parts = [c.to_numpy(zero_copy_only=False) for c in chunks]
+        scalars: NDArray[Any] = parts[0] if len(parts) == 1 else np.concatenate(parts)
         return scalars.reshape(n, 1)
-    arr: NDArray[Any] = values.to_numpy(zero_copy_only=False)
-    return arr.reshape(n, dim)
+    dim = -1
+    views: list[NDArray[Any]] = []
+    for c in chunks:
+        if pa.types.is_fixed_size_list(c.type):
+            d = int(c.type.list_size)
+        else:
+            offsets = c.offsets.to_numpy()
+            lens = np.diff(offsets)
+            d = int(lens[0])
+            if not np.all(lens == d):
+                raise DatasetLoadError(f"{path}: column {name!r} has rows of different lengths (expected all {d})")
+        if dim not in (-1, d):
+            raise DatasetLoadError(f"{path}: column {name!r} has rows of {dim} and of {d} values")
+        dim = d
+        views.append(c.flatten().to_numpy(zero_copy_only=False).reshape(len(c), d))
+    return views[0] if len(views) == 1 else np.concatenate(views)
 
 
 def _data_files(root: Path) -> list[Path]:
@@ -141,6 +153,29 @@ def _data_files(root: Path) -> list[Path]:
             f"no data files under {root / 'data'} (expected chunk-*/file-*.parquet): is {root} a LeRobot v3.0 dataset?"
         )
     return files
+
+
+def _read_columns(root: Path, files: list[Path], wanted: list[str]) -> pa.Table:
+    """The `wanted` columns and every timing column of all data files as one table (files in path order), read
+    by pyarrow's dataset reader in one call: only those columns are decoded, files in parallel."""
+    import pyarrow.dataset as pds
+    import pyarrow.parquet as pq
+
+    names = pq.read_schema(files[0]).names  # a dataset's files share one schema (lerobot writes them so)
+    missing = [c for c in wanted if c not in names]
+    if missing:
+        raise DatasetLoadError(f"{files[0]} lacks columns {missing}: not a toolkit dataset (see docs/architecture.md)")
+    columns = wanted + [c for c in names if c.startswith(TIMING_PREFIX)]
+    dataset = pds.dataset([str(f) for f in files], format="parquet")
+    table = dataset.to_table(columns=columns, use_threads=True)
+    for name in wanted:  # a file without a column the first one has reads as nulls
+        if table.column(name).null_count:
+            files_missing = [f for f in files if name not in pq.read_schema(f).names]
+            raise DatasetLoadError(
+                f"{files_missing[0] if files_missing else root} lacks column {name!r} (or holds nulls in it): "
+                "not a toolkit dataset (see docs/architecture.md)"
+            )
+    return table
 
 
 def load_episodes(
@@ -153,9 +188,6 @@ def load_episodes(
     split: "train" or "test" selects episodes by their sidecar record; None takes every episode.
     episodes: dataset episode indices to keep (intersected with the split when both are given).
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     root = Path(root)
     if split is not None and split not in SPLITS:
         raise DatasetLoadError(f"split {split!r} is not one of {SPLITS} (or None for every episode)")
@@ -169,20 +201,17 @@ def load_episodes(
     info = sidecar.read_dataset_info(root)
 
     wanted = [STATE_KEY, TACTILE_KEY, ACTION_KEY, "episode_index", "frame_index"]
-    tables = []
-    for path in _data_files(root):
-        schema = pq.read_schema(path)
-        missing = [c for c in wanted if c not in schema.names]
-        if missing:
-            raise DatasetLoadError(f"{path} lacks columns {missing}: not a toolkit dataset (see docs/architecture.md)")
-        timing_cols = [c for c in schema.names if c.startswith(TIMING_PREFIX)]
-        tables.append(pq.read_table(path, columns=wanted + timing_cols))
-    table = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
+    table = _read_columns(root, _data_files(root), wanted)
 
-    ep = table.column("episode_index").to_numpy().astype(np.int64)
-    frame = table.column("frame_index").to_numpy().astype(np.int64)
-    order = np.lexsort((frame, ep))
-    ep = ep[order]
+    ep_all = _fixed_list_to_array(table.column("episode_index"), "episode_index", root).reshape(-1).astype(np.int64)
+    frame = _fixed_list_to_array(table.column("frame_index"), "frame_index", root).reshape(-1).astype(np.int64)
+    # Files in path order hold the episodes in order (lerobot's layout, compacted or one file per episode): then
+    # no sort and no gather is needed. Otherwise frames are put in (episode, frame) order.
+    in_order = bool(
+        ep_all.size == 0 or (np.all(np.diff(ep_all) >= 0) and np.all((np.diff(frame) == 1) | (np.diff(ep_all) > 0)))
+    )
+    order: NDArray[np.intp] | None = None if in_order else np.lexsort((frame, ep_all))
+    ep = ep_all if order is None else ep_all[order]
     present = np.unique(ep)
     keep = present
     if split is not None:
@@ -194,13 +223,21 @@ def load_episodes(
             raise DatasetLoadError(f"episodes {unknown.tolist()} are not in {root} (it has {present.size} episodes)")
         keep = np.intersect1d(keep, asked)
 
-    rows = order[np.isin(ep, keep)]
-    ep_kept = table.column("episode_index").to_numpy().astype(np.int64)[rows]
+    if keep.size == present.size:  # every episode: rows as read (or sorted)
+        rows = order
+        ep_kept = ep
+    else:
+        mask = np.isin(ep, keep)
+        rows = np.flatnonzero(mask) if order is None else order[mask]
+        ep_kept = ep[mask]
     uniq, starts, lengths = np.unique(ep_kept, return_index=True, return_counts=True)
+
+    def take(arr: NDArray[Any]) -> NDArray[Any]:
+        return arr if rows is None else arr[rows]
 
     def column(name: str) -> NDArray[np.float32]:
         arr = _fixed_list_to_array(table.column(name), name, root)
-        return np.ascontiguousarray(arr[rows], dtype=np.float32)
+        return np.ascontiguousarray(take(arr), dtype=np.float32)
 
     state, tactile, action = column(STATE_KEY), column(TACTILE_KEY), column(ACTION_KEY)
     if not (state.shape[0] == tactile.shape[0] == action.shape[0]):
@@ -208,7 +245,8 @@ def load_episodes(
     timing: dict[str, NDArray[np.int64]] = {}
     for name in table.column_names:
         if name.startswith(TIMING_PREFIX):
-            timing[name] = _fixed_list_to_array(table.column(name), name, root).reshape(-1)[rows].astype(np.int64)
+            values = _fixed_list_to_array(table.column(name), name, root).reshape(-1)
+            timing[name] = np.ascontiguousarray(take(values), dtype=np.int64)
     return EpisodeArrays(
         state=state,
         tactile=tactile,

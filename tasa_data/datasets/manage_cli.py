@@ -1,5 +1,5 @@
 """The dataset-management subcommands of `tasa-dataset`: select, filter, delete-episodes, relabel, merge, resample,
-import, export and coverage.
+import, export, coverage and adopt.
 
 `COMMANDS` maps each name to (config class, function, one-line help) for `tasa_data.cli.run_subcommands`;
 `tasa_data.datasets.cli` merges it with info / check / repair. Pass `dict_fields=DICT_FIELDS` so that
@@ -116,6 +116,16 @@ class ExportConfig:
     root: str = ""  # dataset to export
     output: str = ""  # .npz file to write ([N, T, D] arrays, bounds, sidecar)
     split: str | None = None  # only this split (train | test)
+    dry_run: bool = False
+    log_level: str = "INFO"
+
+
+@dataclass
+class AdoptConfig:
+    root: str = ""  # dataset edited by a stock lerobot tool (its meta/tasa is gone); its frames are not touched
+    # The dataset before the stock edit (e.g. the NAME_old folder of an in-place lerobot-edit-dataset), or its
+    # meta/tasa folder; several for a merge: --from_sidecar=[day1,day2]. Records are matched by content.
+    from_sidecar: str | None = None
     dry_run: bool = False
     log_level: str = "INFO"
 
@@ -253,6 +263,24 @@ def run_export(cfg: ExportConfig) -> int:
     return 0
 
 
+def _paths(text: str | None) -> list[str]:
+    """`--from_sidecar=PATH` or `--from_sidecar=[A,B]` as a list of paths."""
+    if not text:
+        return []
+    text = text.strip()
+    if text.startswith("[") and text.endswith("]"):
+        return [p.strip().strip("'\"") for p in text[1:-1].split(",") if p.strip()]
+    return [text]
+
+
+@_user_errors
+def run_adopt(cfg: AdoptConfig) -> int:
+    from tasa_data.datasets.adopt import adopt
+
+    adopt(_need(cfg.root, "--root"), _paths(cfg.from_sidecar), cfg.dry_run)
+    return 0
+
+
 @_user_errors
 def run_coverage(cfg: CoverageConfig) -> int:
     from tasa_data.datasets.atomic import recover
@@ -274,6 +302,7 @@ COMMANDS: dict[str, tuple[type, Callable[[Any], int | None], str]] = {
     "import": (ImportConfig, run_import, "the lab's per-step pickles (--allow_pickle=true) or an exported .npz"),
     "export": (ExportConfig, run_export, "[N, T, D] arrays with min-max bounds to a .npz (no pickle)"),
     "coverage": (CoverageConfig, run_coverage, "episodes per condition and split against the paper's protocol"),
+    "adopt": (AdoptConfig, run_adopt, "rebuild meta/tasa after a stock lerobot edit (--from_sidecar: the original)"),
 }
 
 

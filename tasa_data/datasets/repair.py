@@ -1,5 +1,6 @@
-"""Crash recovery of a toolkit dataset (`repair(root)`): quarantine what no committed episode refers to,
-rebuild info and stats, trim a torn sidecar line and replay the journal, so the dataset loads again."""
+"""Crash recovery of a toolkit dataset (`repair(root)`): quarantine what no committed episode refers to and
+temporary files, rebuild info and stats, trim a torn sidecar line and replay the journal, so the dataset
+loads again."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from tasa_data.datasets import durable, sidecar
+from tasa_data.datasets import durable, sidecar, stock_view
 from tasa_data.datasets.appender import (
     LeRobotAppender,
     data_files,
@@ -22,7 +23,7 @@ from tasa_data.datasets.appender import (
     location_columns,
     read_tasks,
 )
-from tasa_data.datasets.errors import DatasetWriterError
+from tasa_data.datasets.errors import DatasetBusyError, DatasetWriterError
 from tasa_data.datasets.journal import JournalEntry, finish_episode, pending_journals
 from tasa_data.datasets.sidecar import EpisodeRecord
 from tasa_data.datasets.video import camera_specs_for, info_video_keys, video_files, video_path
@@ -38,7 +39,7 @@ class RepairReport:
     replayed: list[int] = field(default_factory=list)
     completed: list[int] = field(default_factory=list)  # committed episodes whose sidecar step was finished
     quarantined: list[str] = field(default_factory=list)
-    removed_temp: list[str] = field(default_factory=list)
+    quarantined_temp: list[str] = field(default_factory=list)  # staged files of a killed writer, also quarantined
     sidecar_dropped: list[str] = field(default_factory=list)
     metadata_rebuilt: bool = False
     notes: list[str] = field(default_factory=list)
@@ -49,7 +50,7 @@ class RepairReport:
             self.replayed
             or self.completed
             or self.quarantined
-            or self.removed_temp
+            or self.quarantined_temp
             or self.sidecar_dropped
             or self.metadata_rebuilt
         )
@@ -69,21 +70,24 @@ class RepairReport:
             parts.append("rebuilt meta/info.json and meta/stats.json from the committed episodes")
         if self.quarantined:
             parts.append(f"moved {len(self.quarantined)} unreferenced/partial files to {sidecar.QUARANTINE_DIR}")
-        if self.removed_temp:
-            parts.append(f"removed {len(self.removed_temp)} temporary files")
+        if self.quarantined_temp:
+            n = len(self.quarantined_temp)
+            parts.append(f"moved {n} temporary files of a killed writer to {sidecar.QUARANTINE_DIR}")
         if self.sidecar_dropped:
             parts.append(f"dropped sidecar lines: {'; '.join(self.sidecar_dropped)}")
         parts.extend(self.notes)
         return "; ".join(parts)
 
 
-def _quarantine(root: Path, path: Path, report: RepairReport) -> None:
+def _quarantine(root: Path, path: Path, report: RepairReport, temp: bool = False) -> None:
+    """Move `path` to the same place under meta/tasa/quarantine/ (never deleted; an existing one is kept too)."""
     dest = root / sidecar.QUARANTINE_DIR / path.relative_to(root)
     dest.parent.mkdir(parents=True, exist_ok=True)
     if dest.exists():
         dest = dest.with_name(f"{dest.name}.{int(time.time() * 1e3)}")
     shutil.move(str(path), str(dest))
-    report.quarantined.append(str(path.relative_to(root)))
+    sidecar.fsync_dir(dest.parent)
+    (report.quarantined_temp if temp else report.quarantined).append(str(path.relative_to(root)))
 
 
 def _committed_episodes(root: Path, report: RepairReport) -> list[dict[str, Any]]:
@@ -224,24 +228,31 @@ def _repair_sidecar(root: Path, n_episodes: int, report: RepairReport) -> dict[i
     return kept
 
 
-def _remove_temp_files(root: Path, report: RepairReport) -> None:
-    for p in durable.staging_leftovers(root):
-        if not p.exists():  # inside an encoder folder removed just before
-            continue
-        with contextlib.suppress(OSError):
-            if p.is_dir():  # a video encoder's folder of a killed session
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-            report.removed_temp.append(str(p.relative_to(root)))
+def _quarantine_temp_files(root: Path, report: RepairReport) -> None:
+    """Move what a killed writer left staged (its files in meta/tasa/staging/, a video encoder's folder, files an
+    earlier version staged beside their target in data/ or meta/episodes/, the sidecar's own temporary files) to
+    the quarantine, as every file no committed episode refers to."""
+    quarantine = (root / sidecar.QUARANTINE_DIR).as_posix() + "/"
+    found = durable.staging_leftovers(root)
     for sub in durable.STAGING_AREAS:
         base = root / sub
-        if not base.is_dir():
-            continue
-        for p in base.rglob(".*.tmp-*"):  # the sidecar's own temporary files
+        if base.is_dir():  # the sidecar's own temporary files
+            found += [p for p in sorted(base.rglob(".*.tmp-*")) if not p.as_posix().startswith(quarantine)]
+    for p in found:
+        if p.exists() or p.is_symlink():
             with contextlib.suppress(OSError):
-                p.unlink()
-                report.removed_temp.append(str(p.relative_to(root)))
+                _quarantine(root, p, report, temp=True)
+
+
+def finish_interrupted_edit(root: Path) -> list[str]:
+    """Complete or roll back a dataset edit (`tasa-dataset compact`, delete-episodes, ...) that was killed, so
+    the dataset is the old or the new one before it is repaired or resumed (`atomic.recover`)."""
+    from tasa_data.datasets.atomic import DatasetEditError, recover
+
+    try:
+        return recover(root)
+    except DatasetEditError as e:  # another process is editing it right now
+        raise DatasetBusyError(str(e)) from None
 
 
 def repair_locked(root: Path) -> RepairReport:
@@ -249,8 +260,13 @@ def repair_locked(root: Path) -> RepairReport:
     report = RepairReport(root=str(root))
     if not (root / "meta" / "info.json").exists():
         raise DatasetWriterError(f"{root} is not a LeRobot dataset (no meta/info.json): check the --root path")
-    _remove_temp_files(root, report)
+    _quarantine_temp_files(root, report)
+    for p in stock_view.stray_files(root):  # other files stock lerobot would read that the layout does not name
+        _quarantine(root, p, report)
+    before = len(report.quarantined)
     rows = _committed_episodes(root, report)
+    # An interrupted append may have published the statistics of an episode that is now taken out again.
+    dropped_metadata = len(report.quarantined) > before
     referenced = {(r["data/chunk_index"], r["data/file_index"]) for r in rows}
     for p in data_files(root):
         m = re.match(r"chunk-(\d+)$", p.parent.name), re.match(r"file-(\d+)\.parquet$", p.name)
@@ -263,7 +279,7 @@ def repair_locked(root: Path) -> RepairReport:
     for key, chunk, file, p in video_files(root):
         if (key, chunk, file) not in referenced_videos:  # published before a commit that never came
             _quarantine(root, p, report)
-    if not _metadata_consistent(root, rows):
+    if dropped_metadata or not _metadata_consistent(root, rows):
         _rebuild_metadata(root, rows)
         report.metadata_rebuilt = True
     records = _repair_sidecar(root, len(rows), report)
@@ -299,8 +315,10 @@ def repair_locked(root: Path) -> RepairReport:
 def repair(root: str | Path) -> RepairReport:
     """Bring a toolkit dataset back to a loadable state after a crash; idempotent, safe to run any time.
 
-    Files that no committed episode refers to (a partial append) move to meta/tasa/quarantine/, never deleted.
+    Files that no committed episode refers to (a partial append), stray files in the folders stock lerobot reads
+    and a killed writer's temporary files move to meta/tasa/quarantine/ (same relative path), never deleted.
     """
     root = Path(root)
+    finish_interrupted_edit(root)
     with durable.writer_lock(root):
         return repair_locked(root)

@@ -134,9 +134,10 @@ class EpisodeRecord:
     length: int = 0
     recorded_at: str = ""  # ISO 8601, UTC
     calibration_id: str | None = None
-    sync: dict[str, Any] = field(default_factory=dict)  # tick/late/stale counts, sample ages
+    # tick/late/stale counts, sample ages; "quality": the recorder's quality gate (degraded, problems, per stream)
+    sync: dict[str, Any] = field(default_factory=dict)
     baseline: list[float] | None = None  # raw tactile baseline (tips x taxels x axes, flattened)
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)  # attempt, seed; "fault" / "degraded": why it was kept
 
     def validate(self) -> EpisodeRecord:
         if not isinstance(self.episode_index, int) or isinstance(self.episode_index, bool) or self.episode_index < 0:

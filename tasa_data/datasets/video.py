@@ -85,13 +85,18 @@ def encode_episode_video(
     """Encode one episode's frames (T, H, W, 3 uint8) into `path` with lerobot's streaming encoder; returns the
     episode's video statistics as lerobot stores them (per channel, in [0, 1]).
 
-    The mp4 is encoded in `staging_dir` (the dataset's `durable.encoder_staging_dir`; by default a staging
-    folder beside the `videos/<key>/` folders), fsynced and renamed into place, so `path` holds a whole video
-    or nothing. Runs on the writer thread (PyAV releases the GIL while it encodes).
+    The mp4 is encoded in `staging_dir` (by default the dataset's `durable.encoder_staging_dir`, in
+    `meta/tasa/staging/`), fsynced and renamed into place, so `path` holds a whole video or nothing. Runs on
+    the writer thread (PyAV releases the GIL while it encodes).
     """
     from lerobot.datasets.video_utils import StreamingVideoEncoder
 
-    tmp_dir = staging_dir if staging_dir is not None else path.parents[2] / durable.staging_name("encode")
+    if staging_dir is not None:
+        tmp_dir = staging_dir
+    elif path.parents[2].name == "videos":  # inside a dataset: its staging folder, never under videos/
+        tmp_dir = durable.encoder_staging_dir(path.parents[3])
+    else:
+        tmp_dir = path.parents[2] / durable.staging_name("encode")
     tmp_dir.mkdir(parents=True, exist_ok=True)
     key = path.parents[1].name
     # An unbounded queue: lerobot's encoder drops frames when its queue is full; here every frame is kept.

@@ -6,19 +6,21 @@ recorder loses the whole session. This writer never leaves the dataset in that s
 1. the finished episode (arrays, task string, sidecar record, ground truth) is written to a journal file
    `meta/tasa/journal/episode_NNNNNN.npz` (temporary name, fsync, rename): from here the episode is safe
    (`journal.py`);
-2. it is appended to the LeRobot dataset as its own data file and its own episodes-metadata file, each
-   written under a temporary name, fsynced and renamed (the episodes-metadata file is the commit point),
-   then `meta/tasks.parquet`, `meta/stats.json` and `meta/info.json` are replaced atomically (`appender.py`);
-3. the sidecar record and the ground truth are saved, and the journal file is removed (`journal.py`).
+2. it is appended to the LeRobot dataset (`appender.py`, `PUBLISH_ORDER`): its video, `meta/tasks.parquet`
+   (a new task string), its own episodes-metadata file, `meta/stats.json`, `meta/info.json` and last its own
+   data file (the commit point), each written in `meta/tasa/staging/`, fsynced and renamed into place; in this
+   order every prefix loads correctly with stock lerobot or is refused by it;
+3. the ground truth and the sidecar record are saved, and the journal file is removed (`journal.py`).
 
 A camera's frames (a `video` feature) travel raw in the journal; in step 2 they are encoded with lerobot's
 `StreamingVideoEncoder` into `videos/<key>/chunk-XXX/file-XXX.mp4` (one file per episode, `video.py`), which
-is fsynced and renamed into place before the episodes-metadata commit. A kill before the commit leaves an
-mp4 no episode refers to: repair quarantines it and the journal replay encodes the episode again.
+is fsynced and renamed into place before anything names it. A kill before the commit leaves an mp4 no
+episode refers to: repair quarantines it and the journal replay encodes the episode again.
 
 `repair.repair(root)` (run by `open()` on every start, and by `tasa-dataset repair`) puts the dataset back in
-a loadable state after a kill at any of these points: it quarantines files no committed episode refers to,
-rebuilds info and stats from the committed episodes, trims a torn sidecar line, and replays the journal.
+a loadable state after a kill at any of these points: it quarantines files no committed episode refers to
+and temporary files, rebuilds info and stats from the committed episodes, trims a torn sidecar line, and
+replays the journal.
 Where staged files go, how they are published and the writer lock are `durable.py`'s.
 The layout is the one lerobot itself produces when it resumes a dataset (a new file per session), so stock
 `LeRobotDataset(repo_id, root=...)` loads the result. lerobot is imported lazily (it pulls in torch).
@@ -47,7 +49,7 @@ from tasa_data.datasets.appender import LeRobotAppender, create_info
 from tasa_data.datasets.durable import writer_lock
 from tasa_data.datasets.errors import DatasetWriterError
 from tasa_data.datasets.journal import JournalEntry, finish_episode
-from tasa_data.datasets.repair import RepairReport, repair_locked
+from tasa_data.datasets.repair import RepairReport, finish_interrupted_edit, repair_locked
 from tasa_data.datasets.sidecar import CameraSpec, EpisodeRecord
 from tasa_data.datasets.tasks import get_task
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
@@ -135,6 +137,7 @@ class DatasetWriter:
         """Create the dataset, or resume it (repairing it first if the last session was killed)."""
         if self._appender is not None:
             return self
+        finish_interrupted_edit(self.root)  # e.g. a killed compaction: old or new dataset, never a mix
         self.root.mkdir(parents=True, exist_ok=True)
         cm = writer_lock(self.root)
         self._lock_fd = cm.__enter__()

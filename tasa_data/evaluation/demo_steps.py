@@ -37,6 +37,20 @@ class DemoArtifacts:
         width = max((len(k) for k in self.files), default=0)
         return "\n".join(f"  {k:<{width}}  {p}" for k, p in self.files.items())
 
+    def save(self, path: str | Path) -> Path:
+        """Write the paths and numbers as JSON (atomically: temporary file, then rename), for a resumed demo."""
+        path = Path(path)
+        doc = {"files": {k: str(p) for k, p in self.files.items()}, "numbers": self.numbers}
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n", encoding="utf-8")
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> DemoArtifacts:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        return cls({k: Path(p) for k, p in doc["files"].items()}, doc.get("numbers", {}))
+
 
 def _step(progress: Progress, name: str, t0: float) -> None:
     progress(f"[demo] {name} done in {time.monotonic() - t0:.0f} s")

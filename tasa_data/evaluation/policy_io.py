@@ -1,7 +1,7 @@
 """Trained TaSA checkpoints as plain numpy functions for evaluation and rollouts (GPU when there is one).
 
 - `load_selftouch_predictor(path)`: (state (T, n), action (T, n)) -> s_hat (T, n_tactile) in a.u., the
-  command paired with q_t as the checkpoint's `pairing` says (`prev`: action[t-1], `same`: action[t]);
+  command paired with q_t as the checkpoint's `pairing` says (`prev`: action[t], `same`: action[t+1]);
 - `load_motion_controller(path)`: a closed-loop controller `(q, tactile) -> q_cmd` with `reset()`, run
   through the checkpoint's own lerobot pre/post-processors.
 
@@ -61,13 +61,17 @@ def load_pretrained(path: str | Path, expect: tuple[str, ...] = ()) -> Any:
 
 
 def paired_commands(action: np.ndarray, pairing: str) -> np.ndarray:
-    """The command paired with each q_t: `prev` = action[t-1] (first frame: its own), `same` = action[t]."""
+    """The command paired with each q_t of one episode (docs/training.md, "Command pairing").
+
+    `prev` = action[t] (the target in force when q_t was read); `same` = action[t+1] (the command emitted at
+    tick t; the last frame pairs with its own action[t]).
+    """
     action = np.asarray(action)
-    if pairing == "same":
+    if pairing == "prev":
         return action
-    if pairing != "prev":
+    if pairing != "same":
         raise ValueError(f"pairing {pairing!r} must be prev or same")
-    return np.concatenate([action[:1], action[:-1]], axis=0)
+    return np.concatenate([action[1:], action[-1:]], axis=0)
 
 
 def selftouch_predictor_from_policy(policy: Any) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

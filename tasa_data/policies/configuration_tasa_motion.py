@@ -38,8 +38,10 @@ class TasaMotionConfig(HandFields, PreTrainedConfig):
     selftouch_encoder_dims: list[int] | None = None
     selftouch_decoder_dims: list[int] | None = None
     selftouch_pairing: str | None = None
-    # "predicted": s_hat_{t+1} = FCN(q_hat_{t+1}, command) on the model's own predicted joints (the paper's
-    # closed loop); "measured": s_hat_t = FCN(q_t, recorded command) on the sensors.
+    # "predicted": s_hat_{t+1} = FCN(q_hat_{t+1}, the command in force at t+1) on the model's own predicted
+    # joints (the paper's closed loop); "measured": s_hat_t = FCN(q_t, the command in force at t) on the sensors.
+    # The command in force at t+1 is the one emitted at t: recorded action[t+1] under teacher forcing, the
+    # policy's own q_hat_cmd_{t+1} at inference (docs/training.md, "Command pairing").
     selftouch_source: str = "predicted"
     # Loss weights per modality of the next-step prediction.
     tactile_loss_weight: float = 1.0
@@ -98,8 +100,8 @@ class TasaMotionConfig(HandFields, PreTrainedConfig):
 
     @property
     def action_delta_indices(self) -> list[int]:
-        # One leading command (action[t-1]) so the first step has the command in force before it.
-        return list(range(-1, self.sequence_length))
+        # Frame-aligned with the observations: action[t] is the command in force when q_t was read.
+        return list(range(self.sequence_length))
 
     @property
     def reward_delta_indices(self) -> None:

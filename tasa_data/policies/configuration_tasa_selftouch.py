@@ -87,10 +87,12 @@ class TasaSelftouchConfig(HandFields, PreTrainedConfig):
     encoder_dims: list[int] = field(default_factory=lambda: [64, 128])
     decoder_dims: list[int] = field(default_factory=lambda: [64])
     dropout: float = 0.2
-    # Which recorded command is paired with q_t: "prev" = action[t-1] (the target in force at the previous
-    # tick), "same" = action[t] (the target the PD loop was tracking when q_t and T_t were read; see
-    # docs/training.md, "Command pairing"). The first frame of an episode pairs with its own command under
-    # "prev" (lerobot pads by repetition).
+    # Which recorded command is paired with q_t (docs/training.md, "Command pairing"). Frame t holds q_t, T_t
+    # and action[t], the target the PD loop was tracking when q_t and T_t were read. "prev" = action[t]: the
+    # previous command (the paper's q^des_{t-1}, emitted before the measurement, in force at the tick).
+    # "same" = action[t+1]: the command emitted at tick t from that tick's observation (the paper's table's
+    # q^cmd_t); an episode's last frame pairs with its own action[t] (lerobot pads by repetition).
+    # Checkpoints written before this definition with pairing="prev" paired action[t-1].
     pairing: str = "prev"
     # The auxiliary output (n_joints): "state" reconstructs q_t, "command" the paired command, "none" = no loss.
     aux_target: str = "state"
@@ -137,8 +139,9 @@ class TasaSelftouchConfig(HandFields, PreTrainedConfig):
 
     @property
     def action_delta_indices(self) -> list[int] | None:
-        # lerobot-train then hands the policy (B, 2, n_joints): [action[t-1], action[t]].
-        return [-1, 0] if self.pairing == "prev" else None
+        # prev reads the frame's own action (no multi-frame lookup: stock lerobot-train goes as fast as on a
+        # single-frame dataset); same hands the policy (B, 2, n_joints) = [action[t], action[t+1]].
+        return [0, 1] if self.pairing == "same" else None
 
     @property
     def reward_delta_indices(self) -> None:

@@ -2,9 +2,10 @@
 
 Autograd and torch.optim spend most of a step on bookkeeping when the model is 30k parameters and the batch
 is 100. Here the parameters, Adam moments and gradients are each one contiguous vector, the backward pass is
-written out (GELU derivative, dropout masks, weight and bias gradients), and `steps_per_call` steps run in
-one function, which torch.compile turns into a single graph. The arithmetic equals torch.optim.Adam on the
-same model (tests check it).
+written out (native GELU backward, dropout masks, weight and bias gradients written into the flat gradient),
+Adam is one fused kernel over the whole vector, and `steps_per_call` steps run in one call: eagerly, as one
+CUDA graph on a GPU (`use_cuda_graph`), or through torch.compile. The arithmetic equals torch.optim.Adam on
+the same model (tests check it).
 """
 
 from __future__ import annotations
@@ -44,13 +45,19 @@ class FusedFCNTrainer:
         self.numel = sum(o * i + o for o, i in self.shapes)
         self.flat = torch.zeros(self.numel, device=self.device)
         self.load_from(fcn)
+        self.grad = torch.zeros_like(self.flat)
         self.exp_avg = torch.zeros_like(self.flat)
         self.exp_avg_sq = torch.zeros_like(self.flat)
         self.step_count = torch.zeros((), device=self.device)
+        self._params = self._views(self.flat)
+        self._grads = self._views(self.grad)
+        self._has_mask = [d and self.dropout > 0 for d in self.dropout_flags]
         # Loss = sum over outputs of column_weight * squared error, averaged over the batch.
         self.colw = column_weights.to(self.device, torch.float32)
         self.lr, self.betas, self.eps = float(lr), betas, float(eps)
         self._compiled: Callable | None = None
+        self._graph: _StepGraph | None = None
+        self._fused_adam = True
 
     # ----- parameters in and out of the module -----
     def _views(self, flat: Tensor) -> list[tuple[Tensor, Tensor]]:
@@ -76,79 +83,106 @@ class FusedFCNTrainer:
                 lin.bias.copy_(b)
 
     # ----- the step -----
-    def _one_step(
-        self, flat: Tensor, m: Tensor, v: Tensor, t: Tensor, x: Tensor, y: Tensor, masks: list[Tensor]
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        params = self._views(flat)
-        acts, pres = [x], []
-        used_masks: list[Tensor | None] = []  # per layer: its dropout mask, None without dropout
+    def _one_step(self, x: Tensor, y: Tensor, masks: list[Tensor], colw2: Tensor) -> Tensor:
+        """One step in place: forward, written-out backward into the flat gradient, Adam; returns 2 x loss.
+
+        About 30 tensor ops (autograd + torch.optim.Adam on the same module: about 200): native GELU and
+        its backward, gradients written straight into their slices of `grad`, one fused Adam kernel over
+        the whole flat vector.
+        """
+        params, grads = self._params, self._grads
+        inputs, pres = [], []
+        used: list[Tensor | None] = []
         h = x
         k_mask = 0
         for k, (w, b) in enumerate(params):
+            inputs.append(h)
             z = torch.addmm(b, h, w.t())
-            cdf = 0.5 * (1.0 + torch.erf(z * _SQRT_HALF))
-            h = z * cdf
-            pres.append((z, cdf))
-            if self.dropout_flags[k] and self.dropout > 0:
+            pres.append(z)
+            h = torch.nn.functional.gelu(z)
+            if self._has_mask[k]:
                 mk = masks[k_mask]
                 k_mask += 1
                 h = h * mk
-                used_masks.append(mk)
+                used.append(mk)
             else:
-                used_masks.append(None)
-            acts.append(h)
+                used.append(None)
         diff = h - y
-        batch = x.shape[0]
-        loss = (diff * diff * self.colw).sum() / batch
-        g_out = diff * (self.colw * (2.0 / batch))
-        grads: list[Tensor] = []
+        g = diff * colw2  # d loss / d output, loss = sum(colw * diff^2) / batch
+        loss2 = torch.vdot(diff.view(-1), g.view(-1))  # = 2 x loss
         for k in range(len(params) - 1, -1, -1):
-            used = used_masks[k]
-            if used is not None:
-                g_out = g_out * used
-            z, cdf = pres[k]
-            # d/dz [z * Phi(z)] = Phi(z) + z * phi(z)
-            g_z = g_out * (cdf + z * torch.exp(-0.5 * z * z) * _INV_SQRT_2PI)
-            grads.append(g_z.sum(0))
-            grads.append((g_z.t() @ acts[k]).reshape(-1))
+            used_k = used[k]
+            if used_k is not None:
+                g = g * used_k
+            g_z = torch.ops.aten.gelu_backward(g, pres[k])
+            gw, gb = grads[k]
+            torch.sum(g_z, 0, out=gb)
+            torch.mm(g_z.t(), inputs[k], out=gw)
             if k > 0:
-                g_out = g_z @ params[k][0]
-        g = torch.cat(grads[::-1])
+                g = torch.mm(g_z, params[k][0])
+        self.step_count.add_(1)
         b1, b2 = self.betas
-        t = t + 1
-        m = m * b1 + g * (1 - b1)
-        v = v * b2 + g * g * (1 - b2)
-        bc1 = 1 - b1**t
-        bc2 = 1 - b2**t
-        flat = flat - (self.lr / bc1) * m / (v.sqrt() / bc2.sqrt() + self.eps)
-        return flat, m, v, t, loss
+        if self._fused_adam:
+            torch._fused_adam_(
+                [self.flat], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.step_count],
+                lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False,
+            )  # fmt: skip
+        else:  # the same arithmetic in plain ops (what torch.compile traces)
+            g = self.grad
+            self.exp_avg.mul_(b1).add_(g, alpha=1 - b1)
+            self.exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+            bc1 = 1 - b1**self.step_count
+            bc2 = (1 - b2**self.step_count).sqrt()
+            denom = (self.exp_avg_sq.sqrt() / bc2).add_(self.eps)
+            self.flat.sub_(self.exp_avg / denom * (self.lr / bc1))
+        return loss2
 
-    def _steps(
-        self, flat: Tensor, m: Tensor, v: Tensor, t: Tensor, X: Tensor, Y: Tensor, idx: Tensor, rand: list[Tensor]
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        losses = []
-        for s in range(idx.shape[0]):
-            rows = idx[s]
-            masks = [(r[s] >= self.dropout).to(X.dtype) * self.keep_scale for r in rand]
-            flat, m, v, t, loss = self._one_step(flat, m, v, t, X[rows], Y[rows], masks)
-            losses.append(loss)
-        return flat, m, v, t, torch.stack(losses)
+    def _steps(self, xb: Tensor, yb: Tensor, rand: list[Tensor], losses: Tensor) -> None:
+        """Steps over (steps, batch, ...) inputs and dropout draws, in place; each step's loss into `losses`."""
+        masks = [(r >= self.dropout).to(xb.dtype).mul_(self.keep_scale) for r in rand]
+        colw2 = self.colw * (2.0 / xb.shape[1])
+        out = [self._one_step(xb[s], yb[s], [m[s] for m in masks], colw2) for s in range(xb.shape[0])]
+        torch.stack(out, out=losses)
+        losses.mul_(0.5)
 
     def compile(self) -> None:
         """Compile the multi-step function (one graph per steps-per-call shape; a few seconds to a minute once)."""
-        self._compiled = torch.compile(self._steps, dynamic=False, fullgraph=True)
+        self._fused_adam = False
+        self._compiled = torch.compile(self._steps, dynamic=False)
 
     def run(self, X: Tensor, Y: Tensor, idx: Tensor, generator: torch.Generator) -> Tensor:
-        """Train on batches idx (steps, batch) of rows of X/Y; returns each step's loss."""
+        """Train on batches idx (steps, batch) of rows of X/Y; returns each step's loss.
+
+        With a captured CUDA graph of this shape (`use_cuda_graph`) the rows and dropout draws go into its
+        static buffers and the whole multi-step call is one graph replay; otherwise eager (or compiled).
+        """
         n_steps, batch = idx.shape
+        graph = self._graph if self._graph is not None and self._graph.shape == (n_steps, batch) else None
+        if graph is not None:
+            torch.index_select(X, 0, idx.reshape(-1), out=graph.xb.view(-1, X.shape[1]))
+            torch.index_select(Y, 0, idx.reshape(-1), out=graph.yb.view(-1, Y.shape[1]))
+            for r in graph.rand:
+                torch.rand(r.shape, generator=generator, device=self.device, out=r)
+            graph.graph.replay()
+            return graph.losses.clone()
         rand = [
             torch.rand(n_steps, batch, w, device=self.device, generator=generator) for w in self.widths_with_dropout
         ]
+        losses = torch.empty(n_steps, device=self.device)
         fn = self._compiled if self._compiled is not None else self._steps
-        self.flat, self.exp_avg, self.exp_avg_sq, self.step_count, losses = fn(
-            self.flat, self.exp_avg, self.exp_avg_sq, self.step_count, X, Y, idx, rand
-        )
+        fn(X[idx], Y[idx], rand, losses)
         return losses
+
+    def state_tensors(self) -> list[Tensor]:
+        """What a step changes: parameters, Adam moments, the step count (and the gradient buffer)."""
+        return [self.flat, self.exp_avg, self.exp_avg_sq, self.step_count, self.grad]
+
+    def use_cuda_graph(self, n_steps: int, batch: int) -> bool:
+        """Capture `n_steps` steps of `batch` rows as one CUDA graph (replayed by `run`); False off CUDA."""
+        if self.device.type != "cuda":
+            return False
+        self._graph = _StepGraph(self, n_steps, batch)
+        return True
 
     @torch.no_grad()
     def evaluate(self, X: Tensor, Y: Tensor, chunk: int = 65536) -> tuple[float, Tensor]:
@@ -165,3 +199,30 @@ class FusedFCNTrainer:
             total += (d2 * self.colw).sum()
         n = max(X.shape[0], 1)
         return float(total / n), per_col / n
+
+
+class _StepGraph:
+    """`steps` fused steps captured as one CUDA graph over static input buffers (torch.cuda.graphs).
+
+    Capture records kernels without running them; the warm-up call before it does run, so the training
+    state is saved before and restored after (the graph then starts from the untouched model).
+    """
+
+    def __init__(self, trainer: FusedFCNTrainer, steps: int, batch: int) -> None:
+        dev = trainer.device
+        self.shape = (steps, batch)
+        self.xb = torch.zeros(steps, batch, trainer.shapes[0][1], device=dev)
+        self.yb = torch.zeros(steps, batch, trainer.shapes[-1][0], device=dev)
+        self.rand = [torch.ones(steps, batch, w, device=dev) for w in trainer.widths_with_dropout]
+        self.losses = torch.zeros(steps, device=dev)
+        saved = [t.clone() for t in trainer.state_tensors()]
+        side = torch.cuda.Stream(dev)
+        side.wait_stream(torch.cuda.current_stream(dev))
+        with torch.cuda.stream(side):
+            trainer._steps(self.xb, self.yb, self.rand, self.losses)
+        torch.cuda.current_stream(dev).wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            trainer._steps(self.xb, self.yb, self.rand, self.losses)
+        for t, v in zip(trainer.state_tensors(), saved):
+            t.copy_(v)

@@ -1,23 +1,30 @@
 """The TaSA motion LSTM (phase 2): next tactile, next joints and next command from q_t, s_hat_t and T_t.
 
 A frozen self-touch FCN (copied in from a tasa_selftouch checkpoint, no gradient, always in eval mode)
-closes the loop: s_hat_{t+1} = FCN(q_hat_{t+1}, command), a differentiable forward model of self-contact.
+closes the loop: s_hat_{t+1} = FCN(q_hat_{t+1}, the command in force at t+1), a differentiable forward model
+of self-contact. The command in force at t+1 is the one emitted at tick t: the recorded action[t+1] under
+teacher forcing, the policy's own q_hat_cmd_{t+1} at inference (it is what the policy sends at t).
 Batches are lerobot-normalised sequences (B, L, dim); `select_action` runs one tick at a time at 10 Hz and
 keeps the recurrent state across calls until `reset()`.
 """
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
+
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+import tasa_data.policies.processor_steps  # noqa: F401  (registers the processor steps its checkpoints name)
 from tasa_data.policies.configuration_tasa_motion import TasaMotionConfig
 from tasa_data.policies.configuration_tasa_selftouch import ACTION_KEY, STATE_KEY, TACTILE_KEY, TasaSelftouchConfig
 from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
-from tasa_data.policies.scaling import MinMaxScaler
+from tasa_data.policies.scaling import MinMaxScaler, from_unit
 
 PAD_KEY = f"{STATE_KEY}_is_pad"
+log = logging.getLogger(__name__)
 
 
 def _masked_mse(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -29,11 +36,65 @@ def _batched(x: Tensor) -> Tensor:
     return x.unsqueeze(0) if x.dim() == 1 else x
 
 
+def _affine(fn: Callable[[Tensor], Tensor], like: Tensor) -> tuple[Tensor, Tensor]:
+    """(scale, shift) of an elementwise affine map, read off at 0 and 1 (the min-max scalers are affine)."""
+    zero = fn(torch.zeros_like(like))
+    return fn(torch.ones_like(like)) - zero, zero
+
+
+class _InferencePlan:
+    """Detached weights of one tick with the scaler chains folded in (built once, rebuilt if weights change).
+
+    The FCN's input scaling (this policy's joint scales -> the FCN's) is folded into its first layer, and its
+    output chain (from_unit, the FCN's tactile scale -> this policy's) into one (scale, shift): a tick is
+    then about 20 tensor ops with no module calls.
+    """
+
+    def __init__(self, policy: TasaMotionPolicy) -> None:
+        cell = policy.cell
+        self.lstm = (cell.weight_ih.detach(), cell.weight_hh.detach(), cell.bias_ih.detach(), cell.bias_hh.detach())
+        lins = [m for m in policy.decoder if isinstance(m, nn.Linear)]
+        self.dec = [(m.weight.detach(), m.bias.detach()) for m in lins]
+        self.fcn: list[tuple[Tensor, Tensor]] = []
+        st = policy.selftouch
+        if st is None:
+            return
+        n, nt = policy.n_joints, policy.n_tactile
+        ref = policy.state_scaler.min.detach()
+        a_q, b_q = _affine(lambda x: st.state_scaler.normalize(policy.state_scaler.unnormalize(x)), ref)
+        a_c, b_c = _affine(lambda x: st.action_scaler.normalize(policy.action_scaler.unnormalize(x)), ref)
+        layers = [(m.weight.detach(), m.bias.detach()) for m in st.fcn.linears()]
+        w1, b1 = layers[0]
+        w1q, w1c = w1[:, :n], w1[:, n:]
+        self.fcn.append((torch.cat([w1q * a_q, w1c * a_c], dim=1), b1 + w1q @ b_q + w1c @ b_c))
+        self.fcn += layers[1:-1]
+        w_out, b_out = layers[-1]
+        self.fcn.append((w_out[:nt], b_out[:nt]))  # only s_hat: the auxiliary output is not used here
+        t_ref = policy.tactile_scaler.min.detach()
+        self.s_scale, self.s_shift = _affine(
+            lambda g: policy.tactile_scaler.normalize(st.tactile_scaler.unnormalize(from_unit(g))), t_ref
+        )
+
+    def selftouch(self, q: Tensor, command: Tensor) -> Tensor:
+        """s_hat in the motion policy's tactile scale (= policy.selftouch_of, eval mode, no grad)."""
+        h = torch.cat([q, command], dim=-1)
+        for w, b in self.fcn:
+            h = nn.functional.gelu(torch.addmm(b, h, w.t()))
+        return torch.addcmul(self.s_shift, h, self.s_scale)
+
+    def decode(self, h: Tensor) -> Tensor:
+        (w1, b1), (w2, b2) = self.dec
+        return torch.addmm(b2, torch.relu(torch.addmm(b1, h, w1.t())), w2.t())
+
+
 class TasaMotionPolicy(PreTrainedPolicy):
     """Motion LSTM as a lerobot policy: forward -> (loss, metrics); select_action -> next command."""
 
     config_class = TasaMotionConfig
     name = "tasa_motion"
+    # predict_step on the folded, detached tick weights (_InferencePlan); False runs the module path, the
+    # reference the plan is tested against (and the "before" of benchmarks/bench_inference.py).
+    folded_tick: bool = True
 
     def __init__(self, config: TasaMotionConfig, dataset_stats: dict | None = None, **kwargs):
         super().__init__(config)
@@ -74,6 +135,12 @@ class TasaMotionPolicy(PreTrainedPolicy):
             cfg.selftouch_encoder_dims = list(st_cfg.encoder_dims)
             cfg.selftouch_decoder_dims = list(st_cfg.decoder_dims or [])
             cfg.selftouch_pairing = st_cfg.pairing
+            if st_cfg.pairing == "same":
+                log.warning(
+                    "self-touch checkpoint %s was trained with pairing=same (the command emitted at t); the motion "
+                    "model can only give it the command in force at t, one tick older: prefer pairing=prev",
+                    cfg.selftouch_path,
+                )
         else:
             # Restoring a motion checkpoint: the FCN weights come with it, only its shape is needed here.
             st_cfg = TasaSelftouchConfig(
@@ -120,9 +187,6 @@ class TasaMotionPolicy(PreTrainedPolicy):
         nt, n = self.n_tactile, self.n_joints
         return y[..., :nt], y[..., nt : nt + n], y[..., nt + n :]
 
-    def _paired(self, cmd_prev: Tensor, cmd_same: Tensor) -> Tensor:
-        return cmd_same if self.config.selftouch_pairing == "same" else cmd_prev
-
     def rollout(
         self,
         q: Tensor,
@@ -131,7 +195,12 @@ class TasaMotionPolicy(PreTrainedPolicy):
         mix: float = 1.0,
         noise_std: float = 0.0,
     ) -> Tensor:
-        """Decoder outputs (B, L, out) over a sequence; `command` is (B, L+1, n) with command[:, k] = action[k-1].
+        """Decoder outputs (B, L, out) over a sequence; `command` is (B, L, n) frame-aligned: command[:, t] =
+        action[t], the command in force when q_t was read (the FCN's `prev` pairing).
+
+        The FCN always gets the command in force at its tick. Under an FCN trained with pairing `same`
+        (the command emitted at t) that is one tick stale: the command emitted at t is this tick's own
+        output, unknown when s_hat_t is needed (feeding the recorded one would leak the tick's target).
 
         mix = 1 feeds the sensors (teacher forcing); mix < 1 blends in the model's own previous predictions,
         mix = 0 is a free-running closed loop after the first tick.
@@ -141,14 +210,17 @@ class TasaMotionPolicy(PreTrainedPolicy):
             q = q + noise_std * torch.randn_like(q)
             tactile = tactile + noise_std * torch.randn_like(tactile)
         closed_selftouch = self.config.uses_selftouch and self.config.selftouch_source == "predicted"
-        if mix >= 1.0 and not closed_selftouch:
-            return self._rollout_fused(q, tactile, command)
+        if mix >= 1.0:
+            return (
+                self._rollout_closed(q, tactile, command)
+                if closed_selftouch
+                else self._rollout_fused(q, tactile, command)
+            )
         h = q.new_zeros(B, self.config.hidden_dim)
         c = q.new_zeros(B, self.config.hidden_dim)
         outs = []
         q_pred: Tensor | None = None
         t_pred: Tensor | None = None
-        c_pred: Tensor | None = None
         s_next: Tensor | None = None
         for t in range(L):
             q_in, t_in = q[:, t], tactile[:, t]
@@ -158,28 +230,74 @@ class TasaMotionPolicy(PreTrainedPolicy):
                 t_in = mix * t_in + (1 - mix) * t_pred
             s_in = None
             if self.config.uses_selftouch:
-                if t == 0 or not closed_selftouch:
-                    s_in = self.selftouch_of(q_in, self._paired(command[:, t], command[:, t + 1]))
-                else:
-                    s_in = s_next
+                s_in = self.selftouch_of(q_in, command[:, t]) if s_next is None else s_next
             h, c = self.cell(self.build_input(q_in, t_in, s_in), (h, c))
             y = self.decoder(h)
             outs.append(y)
-            prev_c_pred = c_pred
             t_pred, q_pred, c_pred = self.split(y)
-            if closed_selftouch:
-                # The command paired with q_{t+1}: action[t] (prev) or the new command, in force at t+1 (same).
+            if closed_selftouch and t + 1 < L:
+                # The command in force at t+1 is the one emitted now: recorded action[t+1], blended with the
+                # model's own q_hat_cmd_{t+1} as the sensors are (at mix = 0 exactly what predict_step uses).
                 in_force = command[:, t + 1]
-                if prev_c_pred is not None and mix < 1.0:
-                    in_force = mix * in_force + (1 - mix) * prev_c_pred
-                s_next = self.selftouch_of(q_pred, self._paired(in_force, c_pred))
+                if mix < 1.0:
+                    in_force = mix * in_force + (1 - mix) * c_pred
+                s_next = self.selftouch_of(q_pred, in_force)
         return torch.stack(outs, dim=1)
+
+    def _rollout_closed(self, q: Tensor, tactile: Tensor, command: Tensor) -> Tensor:
+        """Teacher forcing with the closed self-touch loop: s_hat_{t+1} = FCN(q_hat_{t+1}, action[t+1]).
+
+        Everything known in advance is computed for the whole sequence at once: the LSTM's input gates from
+        q and T, the FCN's command half, the scaler chains (folded into the weights). What stays sequential
+        is what depends on h: per tick one decoder layer, the FCN (its first layer folded with the decoder's
+        q_hat rows) and one `torch.lstm_cell`; the decoder then runs once over all ticks. Equals the
+        step-by-step loop (tested); the FCN stays frozen (its weights are constants here).
+        """
+        st = self.selftouch
+        assert st is not None
+        n, nt, H = self.n_joints, self.n_tactile, self.config.hidden_dim
+        B, L, _ = q.shape
+        with torch.no_grad():
+            plan = _InferencePlan(self)  # only its FCN part and scales are used: constants of the frozen FCN
+        w1, b1 = plan.fcn[0]
+        w1q, w1c = w1[:, :n], w1[:, n:]
+        cell = self.cell
+        w_ih = cell.weight_ih
+        w_q = w_ih[:, :n]
+        if self.config.variant == "rt_self":  # x = [q, s, T]
+            w_s, w_t = w_ih[:, n : n + nt], w_ih[:, n + nt :]
+        else:  # rt_ext, x = [q, T, T - s]: W_T T + W_E (T - s) = (W_T + W_E) T - W_E s
+            w_e = w_ih[:, n + nt :]
+            w_s, w_t = -w_e, w_ih[:, n : n + nt] + w_e
+        w_s_g = w_s * plan.s_scale  # s = s_scale * g + s_shift, g the FCN's last GELU
+        x_pre = (q @ w_q.t() + tactile @ w_t.t()) + (cell.bias_ih + cell.bias_hh + w_s @ plan.s_shift)
+        (wd1, bd1), (wd2, bd2) = [(m.weight, m.bias) for m in self.decoder if isinstance(m, nn.Linear)]
+        wd2q, bd2q = wd2[nt : nt + n], bd2[nt : nt + n]
+        m_fold = w1q @ wd2q  # FCN layer 1 on q_hat = its q half times the decoder's q_hat rows
+        c_pre = command @ w1c.t() + (b1 + w1q @ bd2q)
+        rest = plan.fcn[1:]
+        # unbind once: slicing x_pre[:, t] per tick would make backward add L full-size zero gradients
+        x_ticks, c_ticks = x_pre.unbind(1), c_pre.unbind(1)
+        h = q.new_zeros(B, H)
+        c = q.new_zeros(B, H)
+        hs = []
+        for t in range(L):
+            if t == 0:  # the first tick's self-touch from the measured joints
+                z = torch.addmm(command[:, 0] @ w1c.t() + b1, q[:, 0], w1q.t())
+            else:
+                z = torch.addmm(c_ticks[t], torch.relu(torch.addmm(bd1, h, wd1.t())), m_fold.t())
+            g = nn.functional.gelu(z)
+            for w, b in rest:
+                g = nn.functional.gelu(torch.addmm(b, g, w.t()))
+            h, c = torch.lstm_cell(g, (h, c), w_s_g, cell.weight_hh, x_ticks[t], None)
+            hs.append(h)
+        return self.decoder(torch.stack(hs, dim=1))
 
     def _rollout_fused(self, q: Tensor, tactile: Tensor, command: Tensor) -> Tensor:
         """Teacher forcing with sensor-only inputs: every input is known, so one fused LSTM call does it."""
         s_hat = None
         if self.config.uses_selftouch:
-            s_hat = self.selftouch_of(q, self._paired(command[:, :-1], command[:, 1:]))
+            s_hat = self.selftouch_of(q, command)
         x = self.build_input(q, tactile, s_hat)
         B = x.shape[0]
         h0 = x.new_zeros(1, B, self.config.hidden_dim)
@@ -196,13 +314,14 @@ class TasaMotionPolicy(PreTrainedPolicy):
         if q.dim() == 2:  # one frame per sample: a sequence of length 1 cannot give next-step targets
             raise ValueError("tasa_motion.forward needs sequences (B, L, dim); check observation_delta_indices")
         L = q.shape[1]
-        if command.shape[1] == L:  # no leading command: the first frame pairs with its own command
-            command = torch.cat([command[:, :1], command], dim=1)
+        if command.shape[1] == L + 1:  # the layout before frame-aligned commands: a leading action[-1]
+            command = command[:, 1:]
         pad = batch.get(PAD_KEY)
         valid = torch.ones(q.shape[:2], dtype=torch.bool, device=q.device) if pad is None else ~pad.bool()
         return q, tactile, command, valid
 
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+    def loss_terms(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(loss, tactile MSE, state MSE, action MSE) as tensors: no host sync, so a CUDA graph can hold it."""
         q, tactile, command, valid = self._sequence_batch(batch)
         cfg = self.config
         y = self.rollout(
@@ -216,12 +335,16 @@ class TasaMotionPolicy(PreTrainedPolicy):
         mask = valid[:, 1:] & valid[:, :-1]
         tactile_mse = _masked_mse(t_hat, tactile[:, 1:], mask)
         state_mse = _masked_mse(q_hat, q[:, 1:], mask)
-        action_mse = _masked_mse(c_hat, command[:, 2:], mask)
+        action_mse = _masked_mse(c_hat, command[:, 1:], mask)  # q_hat_cmd_{t+1} vs action[t+1]
         loss = (
             cfg.tactile_loss_weight * tactile_mse
             + cfg.state_loss_weight * state_mse
             + cfg.action_loss_weight * action_mse
         )
+        return loss, tactile_mse, state_mse, action_mse
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        loss, tactile_mse, state_mse, action_mse = self.loss_terms(batch)
         metrics = {
             "tactile_mse": float(tactile_mse.detach()),
             "state_mse": float(state_mse.detach()),
@@ -236,9 +359,29 @@ class TasaMotionPolicy(PreTrainedPolicy):
         self._s_next: Tensor | None = None
         self._in_force: Tensor | None = None
 
+    def _plan(self) -> _InferencePlan:
+        """The folded tick weights, rebuilt when any parameter or buffer changed (training, loading, .to()).
+
+        The check reads each tensor's storage and version counter (in-place updates, load_state_dict and
+        .to() all change one); the tensor list itself is collected once per rebuild.
+        """
+        d = self.__dict__
+        tensors = d.get("_plan_tensors")
+        if tensors is None:
+            tensors = d["_plan_tensors"] = [*self.parameters(), *self.buffers()]
+        key = [(t.data_ptr(), t._version) for t in tensors]
+        plan = d.get("_plan_cache")
+        if plan is None or d.get("_plan_key") != key:
+            d["_plan_tensors"] = tensors = [*self.parameters(), *self.buffers()]
+            with torch.no_grad():
+                plan = _InferencePlan(self)
+            d["_plan_cache"], d["_plan_key"] = plan, [(t.data_ptr(), t._version) for t in tensors]
+        return plan
+
     @torch.no_grad()
     def predict_step(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """One 10 Hz tick: normalised q_t, T_t (and optionally the command in force) -> next-step predictions.
+        """One 10 Hz tick: normalised q_t, T_t (and optionally `action`, the command in force at t, i.e. the one
+        sent at t-1; by default the policy's own last command) -> next-step predictions.
 
         Returns normalised `action` (q_hat_cmd_{t+1}, the command to send), `tactile` (T_hat_{t+1}) and
         `state` (q_hat_{t+1}); the recurrent state carries over to the next call until `reset()`.
@@ -246,27 +389,34 @@ class TasaMotionPolicy(PreTrainedPolicy):
         q = _batched(batch[STATE_KEY])
         tactile = _batched(batch[TACTILE_KEY])
         cfg = self.config
+        plan = self._plan() if self.folded_tick else None
+        selftouch = plan.selftouch if plan is not None else self.selftouch_of
         in_force = batch.get(ACTION_KEY)
         in_force = _batched(in_force) if in_force is not None else self._in_force
         if in_force is None:
             in_force = q  # first tick without a recorded command: the hand is taken to be at its target
         if self._last is not None and cfg.inference_mix < 1.0:
             a = cfg.inference_mix
-            q = a * q + (1 - a) * self._last["state"]
-            tactile = a * tactile + (1 - a) * self._last["tactile"]
+            q = torch.lerp(self._last["state"], q, a)
+            tactile = torch.lerp(self._last["tactile"], tactile, a)
         s_in = None
         if cfg.uses_selftouch:
-            s_in = self._s_next if self._s_next is not None else self.selftouch_of(q, in_force)
+            s_in = self._s_next if self._s_next is not None else selftouch(q, in_force)
         if self._hc is None:
             zeros = q.new_zeros(q.shape[0], cfg.hidden_dim)
             self._hc = (zeros, zeros)
-        h, c = self.cell(self.build_input(q, tactile, s_in), self._hc)
+        x = self.build_input(q, tactile, s_in)
+        if plan is not None:
+            h, c = torch.lstm_cell(x, self._hc, *plan.lstm)
+            y = plan.decode(h)
+        else:
+            h, c = self.cell(x, self._hc)
+            y = self.decoder(h)
         self._hc = (h, c)
-        t_hat, q_hat, c_hat = self.split(self.decoder(h))
+        t_hat, q_hat, c_hat = self.split(y)
         if cfg.uses_selftouch:
-            self._s_next = (
-                self.selftouch_of(q_hat, self._paired(in_force, c_hat)) if cfg.selftouch_source == "predicted" else None
-            )
+            # c_hat is sent now, so it is the command in force at t+1, paired with q_hat_{t+1} (as in training).
+            self._s_next = selftouch(q_hat, c_hat) if cfg.selftouch_source == "predicted" else None
         self._in_force = c_hat  # sent now, so it is the command in force at the next tick
         self._last = {"action": c_hat, "tactile": t_hat, "state": q_hat}
         return self._last

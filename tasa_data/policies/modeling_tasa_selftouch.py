@@ -13,6 +13,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+import tasa_data.policies.processor_steps  # noqa: F401  (registers the processor steps its checkpoints name)
 from tasa_data.policies.configuration_tasa_selftouch import (
     ACTION_KEY,
     STATE_KEY,
@@ -54,9 +55,13 @@ class SelftouchFCN(nn.Module):
 
 
 def paired_command(action: Tensor, pairing: str) -> Tensor:
-    """The command paired with q_t from a batch's action: (B, 2, n) = [a[t-1], a[t]] or (B, n) = a[t]."""
+    """The command paired with q_t from a batch's action.
+
+    (B, 2, n) is lerobot's [action[t], action[t+1]] (pairing "same"): "same" takes action[t+1], "prev"
+    action[t]. (B, n) is already the paired command (action[t] under "prev", as lerobot hands it).
+    """
     if action.dim() == 3:
-        return action[:, 0] if pairing == "prev" else action[:, -1]
+        return action[:, 1] if pairing == "same" and action.shape[1] > 1 else action[:, 0]
     return action
 
 

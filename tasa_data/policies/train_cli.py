@@ -38,6 +38,8 @@ class CommonArgs:
     device: str = "auto"
     # torch.compile the training step (first call compiles: tens of seconds on CPU; cached afterwards).
     compile: bool = False
+    # On CUDA: capture each phase's whole training step as one CUDA graph and replay it (false: eager steps).
+    cuda_graph: bool = True
     seed: int = 0
     # Validate on the test split every N epochs (0: only at the end).
     eval_every: int = 0
@@ -66,7 +68,8 @@ class SelftouchArgs(CommonArgs):
     epochs: int = 20_000
     batch_size: int = 100
     lr: float = 1e-3
-    # Command paired with q_t: "prev" (action[t-1], default) or "same" (action[t]).
+    # Command paired with q_t: "prev" (action[t], the target in force when q_t was read; default) or "same"
+    # (action[t+1], the command emitted at tick t); docs/training.md, "Command pairing".
     pairing: str = "prev"
     # Auxiliary output: "state" (reconstruct q_t), "command" or "none"; and its loss weight.
     aux_target: str = "state"
@@ -125,6 +128,7 @@ def _run_options(cfg: CommonArgs, epochs: int, batch_size: int, lr: float, steps
         seed=cfg.seed,
         device=cfg.device,
         compile=cfg.compile,
+        cuda_graph=cfg.cuda_graph,
         eval_every=cfg.eval_every,
         save_every=cfg.save_every,
         resume=cfg.resume,

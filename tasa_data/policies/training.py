@@ -52,6 +52,9 @@ class RunOptions:
     progress: bool = True
     threads: int = 0
     steps_per_call: int = 25
+    # On CUDA: capture each phase's whole training step (phase 1: steps_per_call fused steps) as one CUDA
+    # graph and replay it (torch.cuda.graphs); False, or off CUDA, runs the same step eagerly.
+    cuda_graph: bool = True
     train_split: str | None = "train"
     val_split: str | None = "test"
     exclude_outcomes: tuple[str, ...] = ()  # sidecar outcomes left out of training and validation
@@ -170,12 +173,21 @@ def policy_features(arrays: EpisodeArrays) -> tuple[dict, dict]:
     return inputs, outputs
 
 
-def previous_command(arrays: EpisodeArrays) -> np.ndarray:
-    """action[t-1] for every frame; an episode's first frame pairs with its own command (as lerobot pads)."""
-    prev = np.empty_like(arrays.action)
-    prev[1:] = arrays.action[:-1]
-    prev[arrays.starts] = arrays.action[arrays.starts]
-    return prev
+def paired_commands(arrays: EpisodeArrays, pairing: str) -> np.ndarray:
+    """The command paired with every q_t (docs/training.md, "Command pairing").
+
+    "prev": action[t], the target the PD loop was tracking when q_t was read (the paper's q^des_{t-1});
+    "same": action[t+1], the command emitted at tick t; an episode's last frame pairs with its own action[t].
+    """
+    if pairing == "prev":
+        return arrays.action
+    if pairing != "same":
+        raise TrainingError(f"pairing {pairing!r} must be prev or same")
+    nxt = np.empty_like(arrays.action)
+    nxt[:-1] = arrays.action[1:]
+    last = (arrays.starts + arrays.lengths - 1)[arrays.lengths > 0]
+    nxt[last] = arrays.action[last]
+    return nxt
 
 
 def _normalize(x: np.ndarray, stats: dict[str, np.ndarray]) -> np.ndarray:
@@ -214,8 +226,7 @@ def selftouch_tensors(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """X = [q_t, command] normalised to [-1, 1]; Y = [T_t, aux] in [0, 1] (the final GELU's range)."""
     q = _normalize(arrays.state, stats[STATE])
-    cmd_raw = previous_command(arrays) if pairing == "prev" else arrays.action
-    cmd = _normalize(cmd_raw, stats[ACTION])
+    cmd = _normalize(paired_commands(arrays, pairing), stats[ACTION])
     tac = _normalize(arrays.tactile, stats[TACTILE])
     aux = cmd if aux_target == "command" else q
     X = np.concatenate([q, cmd], axis=1)
@@ -264,7 +275,11 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         gen.set_state(tensors["generator"])
         epoch0, history = int(progress["epoch"]), list(progress["history"])
         log.info("resumed from %s at epoch %d", resume_from, epoch0)
-    if opts.compile:
+    K = max(1, opts.steps_per_call)
+    graphed = opts.cuda_graph and trainer.use_cuda_graph(K, B)
+    if graphed:
+        log.info("phase 1 step: %d fused steps of batch %d captured as one CUDA graph", K, B)
+    elif opts.compile:
         trainer.compile()
 
     mean_pred = None
@@ -296,12 +311,12 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
             {"epoch": epoch, "history": history, "policy": "tasa_selftouch"},
         )
 
-    K = max(1, opts.steps_per_call)
     total_steps = opts.epochs * steps_per_epoch
     bar = Progress(total_steps, epoch0 * steps_per_epoch, opts.progress, "tasa-train selftouch")
     t_start = time.perf_counter()
     samples_done = 0
     compile_s: float | None = None
+    first_step_at: float | None = None  # wall clock (time.time) when the first call returned
     last_loss = math.nan
     try:
         for epoch in range(epoch0, opts.epochs):
@@ -310,7 +325,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
             for s in range(0, steps_per_epoch, K):
                 t0 = time.perf_counter()
                 chunk = perm[s : s + K]
-                if chunk.shape[0] < K and opts.compile:
+                if chunk.shape[0] < K and trainer._compiled is not None:
                     # A short tail would compile a second graph; run it eagerly instead.
                     fn, trainer._compiled = trainer._compiled, None
                     out = trainer.run(X, Y, chunk, gen)
@@ -318,7 +333,9 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
                 else:
                     out = trainer.run(X, Y, chunk, gen)
                 losses.append(out)
-                if opts.compile and compile_s is None:
+                if first_step_at is None:
+                    first_step_at = time.time()
+                if (graphed or opts.compile) and compile_s is None:
                     # The first compiled call compiles; keep it out of the throughput figure.
                     compile_s = time.perf_counter() - t0
                     t_start += compile_s
@@ -347,7 +364,8 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "policy": "tasa_selftouch",
         "dataset": str(opts.dataset_root),
         "device": device.type,
-        "compiled": opts.compile,
+        "compiled": opts.compile and not graphed,
+        "cuda_graph": graphed,
         "compile_s": compile_s,
         "train_frames": n,
         "val_frames": 0 if Xv is None else int(Xv.shape[0]),
@@ -358,6 +376,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "wall_s_this_run": wall,
         "samples_per_s": samples_done / wall if wall > 0 else 0.0,
         "dataset_load_s": load_s,
+        "first_step_at": first_step_at,
         "final_train_loss": last_loss,
         "history": history,
     }
@@ -383,23 +402,22 @@ def _scalers(policy: Any) -> dict[str, Any]:
 
 
 def sequence_tensors(arrays: EpisodeArrays, stats: dict, device: torch.device) -> dict[str, torch.Tensor]:
-    """Whole episodes padded to the longest: state/tactile (E, L, dim), action (E, L+1, n) with a leading
-    command (action[t-1]; the first frame's own command), and observation.state_is_pad (E, L)."""
+    """Whole episodes padded to the longest: state/tactile/action (E, L, dim), frame-aligned (action[:, t] is
+    action[t], the command in force when q_t was read), and observation.state_is_pad (E, L)."""
     E, L = arrays.num_episodes, int(arrays.lengths.max())
     q = _normalize(arrays.state, stats[STATE])
     t = _normalize(arrays.tactile, stats[TACTILE])
     a = _normalize(arrays.action, stats[ACTION])
     Q = np.zeros((E, L, q.shape[1]), np.float32)
     T = np.zeros((E, L, t.shape[1]), np.float32)
-    A = np.zeros((E, L + 1, a.shape[1]), np.float32)
+    A = np.zeros((E, L, a.shape[1]), np.float32)
     pad = np.ones((E, L), bool)
     for k in range(E):
         sl = arrays.episode_slice(k)
         n = sl.stop - sl.start
-        Q[k, :n], T[k, :n] = q[sl], t[sl]
-        A[k, 0], A[k, 1 : n + 1] = a[sl][0], a[sl]
+        Q[k, :n], T[k, :n], A[k, :n] = q[sl], t[sl], a[sl]
         # Padding repeats the last frame (as lerobot does) and is masked out of the loss.
-        Q[k, n:], T[k, n:], A[k, n + 1 :] = q[sl][-1], t[sl][-1], a[sl][-1]
+        Q[k, n:], T[k, n:], A[k, n:] = q[sl][-1], t[sl][-1], a[sl][-1]
         pad[k, :n] = False
     out = {STATE: Q, TACTILE: T, ACTION: A, f"{STATE}_is_pad": pad}
     return {k: torch.from_numpy(v).to(device) for k, v in out.items()}
@@ -420,8 +438,11 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
     data = sequence_tensors(train, stats, device)
     vdata = sequence_tensors(val, stats, device) if val is not None else None
     params = policy.get_optim_params()
-    # Adam's fused kernel where torch has one (None: torch's default elsewhere).
-    optim = torch.optim.Adam(params, lr=opts.lr, fused=True if device.type in ("cpu", "cuda") else None)
+    use_graph = opts.cuda_graph and device.type == "cuda"
+    # Adam's fused kernel where torch has one (None: torch's default elsewhere); capturable for a CUDA graph.
+    optim = torch.optim.Adam(
+        params, lr=opts.lr, fused=True if device.type in ("cpu", "cuda") else None, capturable=use_graph
+    )
     gen = torch.Generator(device="cpu")
     gen.manual_seed(opts.seed)
     torch.manual_seed(opts.seed)
@@ -464,6 +485,9 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
         )
 
     policy.train()
+    graph = MotionStepGraph(policy, optim, batch_of(data, torch.arange(B, device=device))) if use_graph else None
+    if graph is not None:
+        log.info("phase 2 step: forward, backward and Adam of a %d-sequence batch captured as one CUDA graph", B)
     bar = Progress(
         opts.epochs * steps_per_epoch, epoch0 * steps_per_epoch, opts.progress, f"tasa-train motion {config.variant}"
     )
@@ -478,10 +502,13 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 rows = perm[s * B : (s + 1) * B]
                 batch = batch_of(data, rows)
-                loss, _ = policy.forward(batch)
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                optim.step()
+                if graph is not None and rows.numel() == B:
+                    loss = graph.step(batch)
+                else:
+                    loss = policy.loss_terms(batch)[0]
+                    optim.zero_grad(set_to_none=graph is None)
+                    loss.backward()
+                    optim.step()
                 losses.append(float(loss.detach()))
                 n_frames = int((~batch[f"{STATE}_is_pad"]).sum())
                 frames_done += n_frames
@@ -518,6 +545,7 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
         "batch_size": B,
         "wall_s_this_run": wall,
         "frames_per_s": frames_done / wall if wall > 0 else 0.0,
+        "cuda_graph": graph is not None,
         "dataset_load_s": load_s,
         "final_train_loss": last_loss,
         "history": history,
@@ -528,6 +556,51 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
     checkpoints.write_metrics(opts.output_dir, metrics)
     checkpoints.plot_curve(opts.output_dir, history, f"tasa_motion {config.variant}")
     return metrics
+
+
+class MotionStepGraph:
+    """Phase 2's whole step (forward, backward, Adam) captured as one CUDA graph over a static batch.
+
+    The standard whole-network capture (torch.cuda.graphs): warm up on a side stream (which trains, so the
+    weights and Adam state are saved before and restored after), capture with the gradients unset (the
+    graph's backward then owns and overwrites them), then `step` copies a batch into the static tensors and
+    replays. Needs Adam(capturable=True).
+    """
+
+    def __init__(self, policy: Any, optim: torch.optim.Optimizer, example: dict[str, torch.Tensor]) -> None:
+        self.policy, self.optim = policy, optim
+        self.static = {k: v.clone() for k, v in example.items()}
+        params = [p for g in optim.param_groups for p in g["params"]]
+        saved = [p.detach().clone() for p in params]
+        saved_state = {p: {k: v.clone() for k, v in optim.state[p].items()} for p in params if p in optim.state}
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                optim.zero_grad(set_to_none=False)
+                policy.loss_terms(self.static)[0].backward()
+                optim.step()
+        torch.cuda.current_stream().wait_stream(side)
+        self.graph = torch.cuda.CUDAGraph()
+        # Gradients unset before capture: the captured backward then writes them (no accumulation on replay).
+        optim.zero_grad(set_to_none=True)
+        with torch.cuda.graph(self.graph):
+            self.loss = policy.loss_terms(self.static)[0]
+            self.loss.backward()
+            optim.step()
+        with torch.no_grad():
+            for p, v in zip(params, saved):
+                p.copy_(v)
+            for p in params:  # a resumed run's Adam state back, a fresh run's zeroed
+                for k, v in optim.state[p].items():
+                    if torch.is_tensor(v):
+                        v.copy_(saved_state[p][k]) if p in saved_state else v.zero_()
+
+    def step(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        for k, v in batch.items():
+            self.static[k].copy_(v)
+        self.graph.replay()
+        return self.loss.detach().clone()
 
 
 def _adam_tensors(optim: torch.optim.Optimizer, params: list) -> dict[str, torch.Tensor]:

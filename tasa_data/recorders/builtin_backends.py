@@ -48,6 +48,9 @@ def _xela_real(ctx: RigContext, cfg: XelaConfig):
 
 # ----- fake: the wire-level fakes on loopback, with a scripted operator on the leader -----
 _channel_ids = itertools.count()
+# The fake and simulated hands' PD watchdog in tasa-record: their 333 Hz streams are Python threads on a shared,
+# possibly busy host, so they get 1 s where a real hand gets 15 ms (0.25 s stalls happen on a loaded 2-core machine).
+# A larger --devices.allegro.config.watchdog_s widens it further.
 FAKE_ALLEGRO_WATCHDOG_S = 1.0
 
 
@@ -149,9 +152,10 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
 def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
     from tasa_data.drivers.allegro.process import make_allegro_hand
 
-    cfg = ctx.get_sim().allegro_config()
-    cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)  # the simulated hand is a Python thread too
-    return make_allegro_hand(cfg, profile=ctx.profile)
+    sim_cfg = ctx.get_sim().allegro_config()
+    # The simulated hand is a Python thread too: 1 s, or wider where the rig config asks for it.
+    sim_cfg.watchdog_s = max(cfg.watchdog_s, sim_cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
+    return make_allegro_hand(sim_cfg, profile=ctx.profile)
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):

@@ -12,6 +12,7 @@ durable as soon as it is saved; a crash loses at most the episode in progress.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
@@ -22,6 +23,7 @@ from typing import Any
 from tasa_data.cli import CliError, run_main
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import get_profile
+from tasa_data.recorders.quality import QualityBounds
 from tasa_data.recorders.rig import Rig
 from tasa_data.recorders.rig_config import RIG_KINDS, RigConfig, StreamBounds
 from tasa_data.recorders.rig_context import RigError
@@ -49,6 +51,9 @@ class RecordConfig:
     push_to_hub: bool = False
     # With --push_to_hub: make the Hub repo private.
     private: bool = True
+    # At the end of the session, rewrite the dataset's per-episode files into lerobot's chunked layout
+    # (`tasa-dataset compact`, crash-safe; docs/datasets.md). --compact=false keeps one file per episode.
+    compact: bool = True
     # Which rig: real (devices from the rig config), sim (simulated world) or fake (wire fakes, no world).
     rig: str = "sim"
     # Per-device backend and driver config; usually from --config_path rig.yaml (see docs/recording.md).
@@ -70,6 +75,12 @@ class RecordConfig:
     label_outcomes: bool = False
     # Keep faulted episodes, marked in the sidecar (extra.fault), instead of dropping them.
     keep_faulted: bool = False
+    # The quality gate: a finished episode with a stream stale at more than --quality.max_stale_pct of its
+    # ticks (5 percent), or whose sample age p99 is over --quality.max_age_periods (3) of the stream's periods, is
+    # faulted with the figures (docs/recording.md); --quality.periods_ms.<stream> sets a stream's period (ms).
+    quality: QualityBounds = field(default_factory=QualityBounds)
+    # Keep such degraded episodes instead, marked in the sidecar (sync.quality, extra.degraded).
+    keep_degraded: bool = False
     # Faulted attempts in a row before the session stops.
     max_faults: int = 3
     # A stream's sample older than its bound counts as stale (s).
@@ -86,8 +97,9 @@ class RecordConfig:
     seed: int = 0
     # Progress line period (s).
     progress_every_s: float = 1.0
-    # SCHED_FIFO priority for the tick thread (Linux; needs root, CAP_SYS_NICE or an rtprio limit), below the
-    # Allegro PD loop's 50; where it is not permitted the tick runs normally. 0 keeps normal scheduling.
+    # SCHED_FIFO priority of the 10 Hz tick (its own process by default, see --tick_isolation; a thread with
+    # --tick_isolation=thread). Linux; needs root, CAP_SYS_NICE or an rtprio limit; below the Allegro PD
+    # loop's 50. Where it is not permitted the tick runs normally. 0 keeps normal scheduling.
     realtime_priority: int = 40
     # Where the 10 Hz clock runs: "auto" (its own process when the rig's streams are in shared memory, as on
     # the real, fake and sim rigs), "process" (insist on it), "thread" (a thread of the recorder).
@@ -105,6 +117,12 @@ def _plan(cfg: RecordConfig):
         raise CliError(f"--rig {cfg.rig!r} is not one of {', '.join(RIG_KINDS)}")
     if cfg.episodes < 1:
         raise CliError(f"--episodes must be at least 1, got {cfg.episodes}")
+    root = Path(cfg.root)
+    if root.exists() and not root.is_dir():
+        raise CliError(f"--root {root} is a file, not a dataset folder: give a new folder or an existing dataset")
+    blocking = next((p for p in root.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise CliError(f"--root {root}: {blocking} is a file, not a folder: check the path")
     if cfg.fps <= 0:
         raise CliError(f"--fps must be positive, got {cfg.fps}")
     seconds = cfg.episode_s if cfg.episode_s is not None else task.episode_steps / cfg.fps
@@ -117,6 +135,7 @@ def _plan(cfg: RecordConfig):
         raise CliError(f"--episode_s {cfg.episode_s} gives no frame at {cfg.fps} Hz")
     try:
         profile = get_profile(cfg.profile)
+        cfg.quality.validate()
     except ValueError as e:
         raise CliError(str(e)) from None
     return task, condition, frames, profile
@@ -182,6 +201,8 @@ def record(cfg: RecordConfig) -> int:
         late_after_s=cfg.late_after_s,
         label_outcomes=cfg.label_outcomes,
         keep_faulted=cfg.keep_faulted,
+        quality=cfg.quality,
+        keep_degraded=cfg.keep_degraded,
         max_faults=cfg.max_faults,
         progress_every_s=cfg.progress_every_s,
         seed=cfg.seed,
@@ -200,6 +221,9 @@ def record(cfg: RecordConfig) -> int:
         # The display (rerun) is opened before the devices connect: its import holds the GIL for a while.
         if cfg.display:
             display = _open_display(profile, cfg)
+        # One full garbage collection now, while no device needs the GIL: the session's episode boundaries
+        # then only collect what each episode allocated (RecordingSession._settle_heap).
+        gc.collect()
         rig = Rig(devices, profile=profile, task=task.name, condition=condition, seed=cfg.seed)
         try:
             rig.connect()
@@ -227,6 +251,8 @@ def record(cfg: RecordConfig) -> int:
         f"{len(faulted)} faulted, {sum(r.status == 'discarded' for r in results)} discarded",
         file=sys.stderr,
     )
+    if cfg.compact and saved and not async_writer.errors:
+        _compact(cfg.root)
     if async_writer.errors:
         raise CliError(f"{len(async_writer.errors)} episodes could not be saved: {async_writer.errors[0]}")
     if saved < cfg.episodes and faulted:
@@ -239,6 +265,17 @@ def record(cfg: RecordConfig) -> int:
         except HubPushError as e:
             raise CliError(str(e)) from None
     return 0
+
+
+def _compact(root: str) -> None:
+    """Compact the session's dataset; a failure leaves it as recorded (every episode is saved) and is reported."""
+    from tasa_data.datasets.atomic import DatasetEditError
+    from tasa_data.datasets.compact import compact_dataset
+
+    try:
+        compact_dataset(root, report=lambda line: print(f"tasa-record: {line}", file=sys.stderr))
+    except DatasetEditError as e:
+        print(f"tasa-record: not compacted ({e}); run `tasa-dataset compact --root {root}` later", file=sys.stderr)
 
 
 def _open_display(profile, cfg: RecordConfig):

@@ -4,7 +4,9 @@ For each episode: the tactile baseline is captured with the fingers free (operat
 rig), the 10 Hz synchronizer fills an `EpisodeBuffer` for the episode's length, and the finished episode is
 handed to the `dataset-writer` thread. A fault (a stream stale past its limit, a driver error, a lost
 device) stops the episode at once, holds the hand (teleop stops forwarding), tells the person why, and the
-episode is not saved (kept with `extra.fault` only when asked). Discarded episodes are re-recorded.
+episode is not saved (kept with `extra.fault` only when asked). A finished episode whose samples were too
+often stale or too old (the quality gate, `quality.py`) is faulted with the figures, or kept marked degraded
+with `keep_degraded`. Discarded episodes are re-recorded.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from tasa_data.datasets.tasks import Task
 from tasa_data.datasets.writer import AsyncEpisodeWriter
 from tasa_data.recorders.control import DISCARD, QUIT, STOP, EpisodeControl
 from tasa_data.recorders.episode import EpisodeBuffer
+from tasa_data.recorders.quality import QualityBounds, describe, judge_quality, rig_periods_ms
 from tasa_data.recorders.rig import Rig
 from tasa_data.recorders.rig_config import StreamBounds
 from tasa_data.recorders.sync import Synchronizer, Tick
@@ -52,11 +55,15 @@ class SessionSettings:
     late_after_s: float = 0.005
     label_outcomes: bool = False
     keep_faulted: bool = False
+    # The quality gate (recorders/quality.py): an episode with too many stale or too old samples is faulted
+    # with the figures, or saved and marked degraded with keep_degraded.
+    quality: QualityBounds = field(default_factory=QualityBounds)
+    keep_degraded: bool = False
     max_faults: int = 3  # faulted attempts in a row before the session gives up
     ready_timeout_s: float = 5.0
     progress_every_s: float = 1.0
     seed: int = 0
-    realtime_priority: int = 40  # SCHED_FIFO priority of the tick thread where permitted (0: normal scheduling)
+    realtime_priority: int = 40  # SCHED_FIFO priority of the tick (process or thread) where permitted (0: normal)
     # Collect garbage between episodes and freeze the heap for the episode (see _settle_heap).
     freeze_gc: bool = True
     # Where the 10 Hz clock runs: "process" (its own process, reading the rig's shared-memory board: the
@@ -69,6 +76,7 @@ class SessionSettings:
     def __post_init__(self) -> None:
         if self.tick_isolation not in TICK_ISOLATIONS:
             raise ValueError(f"tick_isolation must be one of {TICK_ISOLATIONS}, got {self.tick_isolation!r}")
+        self.quality.validate()
 
 
 @dataclass
@@ -154,19 +162,22 @@ class RecordingSession:
 
     # ----- one episode -----
     def _settle_heap(self) -> None:
-        """A full garbage collection, between episodes, then the heap frozen for the episode.
+        """Between episodes: collect what the last episode left in reference cycles, then freeze the heap.
 
-        With torch and lerobot loaded the heap holds millions of objects, and a full collection, which holds
-        the GIL throughout, took 90-150 ms on the development machine: the tick (and teleop) could not run,
-        and a 10 Hz tick was missed. Frozen objects are left out of collections, so during the episode the
-        collector only looks at what the episode allocated. Unfreezing first means nothing is frozen for more
-        than one episode: garbage created in one episode is still collected before the next.
+        With torch and lerobot loaded the heap holds hundreds of thousands of objects, and a full collection,
+        which holds the GIL throughout, took 90-150 ms on an idle development machine and 0.7 s on a busy one:
+        the tick (on a thread) missed ticks, and on the fake and simulated rigs, whose simulated hand answers
+        the PD process from a thread of this process, the PD watchdog (0.25 s there without position frames) tripped
+        before the episode started. Frozen objects are left out of collections, so the first boundary of a
+        session only freezes what is there (`tasa-record` collects once before the devices connect), and each
+        later boundary collects just what was allocated since the last freeze (the episode's objects: a few ms)
+        and freezes the survivors. The session unfreezes everything when it ends.
         """
         if not self.settings.freeze_gc:
             return
         t0 = time.perf_counter()
-        gc.unfreeze()
-        gc.collect()
+        if gc.get_freeze_count():
+            gc.collect()
         gc.freeze()
         ms = (time.perf_counter() - t0) * 1e3
         log.debug("heap settled in %.0f ms (%d objects frozen)", ms, gc.get_freeze_count())
@@ -233,6 +244,7 @@ class RecordingSession:
         sync.wait()
         sync.join()
         stats = sync.stats.summary()
+        quality = stats["quality"] = judge_quality(stats, rig_periods_ms(getattr(self.rig, "config", None)), s.quality)
         if sync.fault is not None:
             self.teleop.hold(sync.fault)
             keep = s.keep_faulted and buf.length > 0
@@ -253,6 +265,13 @@ class RecordingSession:
             return EpisodeResult(attempt, "quit", buf.length, "quit during the episode", stats)
         if buf.length == 0:
             return EpisodeResult(attempt, "discarded", 0, "no frames", stats)
+        degraded = describe(quality) if quality["degraded"] else None
+        if degraded is not None and not s.keep_degraded:  # a data fault, not a device's: the hand keeps following
+            self.control.notify(
+                f"episode {saved_so_far + 1} recorded {buf.length} frames but is not saved: {degraded}. "
+                "--keep_degraded true keeps such episodes, marked; --quality.* sets the bounds"
+            )
+            return EpisodeResult(attempt, "faulted", buf.length, degraded, stats)
         outcome = "unlabelled"
         if s.label_outcomes:
             suggestion = None
@@ -260,8 +279,11 @@ class RecordingSession:
                 ok = sim.success()
                 suggestion = None if ok is None else ("success" if ok else "failure")
             outcome = control.ask_outcome(saved_so_far, suggestion)
-        fut = self._submit(buf, baseline, stats, attempt, outcome=outcome)
+        fut = self._submit(buf, baseline, stats, attempt, outcome=outcome, degraded=degraded)
         reason = "stopped early" if command == STOP else ""
+        if degraded is not None:
+            reason = ", ".join(r for r in (reason, degraded) if r)
+            self.control.notify(f"episode {saved_so_far + 1} kept, marked degraded: {degraded}")
         self.printer(
             f"episode {saved_so_far + 1}/{s.episodes} recorded: {buf.length} frames, "
             f"{stats['late_ticks']} late ticks, stale {stats['stale']}; saving"
@@ -286,10 +308,21 @@ class RecordingSession:
             spin_s=s.tick_spin_s,
         )
 
-    def _submit(self, buf: EpisodeBuffer, baseline: np.ndarray, stats: dict, attempt: int, outcome: str, fault=None):
+    def _submit(
+        self,
+        buf: EpisodeBuffer,
+        baseline: np.ndarray,
+        stats: dict,
+        attempt: int,
+        outcome: str,
+        fault: str | None = None,
+        degraded: str | None = None,
+    ):
         extra: dict[str, Any] = {"attempt": attempt, "seed": self.settings.seed + attempt}
         if fault is not None:
             extra["fault"] = fault
+        if degraded is not None:
+            extra["degraded"] = degraded
         record = EpisodeRecord(
             episode_index=0,
             task=self.task.name,

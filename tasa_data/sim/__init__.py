@@ -1,9 +1,10 @@
-"""The simulated rig: index-thumb kinematics, contact to taxels, a simulated operator, object tasks.
+"""The simulated rig on MuJoCo: the left Allegro from the hand profile, taxels from contacts, object tasks.
 
-Entry points: `tasa_data.sim.generate.generate_episode` / `write_dataset` (batch, no wire),
+One world (`tasa_data.sim.mujoco.MujocoWorld`) for everything: `tasa_data.sim.generate.generate_episode` /
+`write_dataset` (batch, no wire; the operator for self-touch, the DART-perturbed expert for object tasks),
 `tasa_data.sim.world.World` + `tasa_data.sim.policy_rollout.rollout` (policies in the world),
-`tasa_data.sim.rig.SimRig` (the world behind the three wire-level fakes). Modules are imported lazily so
-`import tasa_data.sim` stays cheap.
+`tasa_data.sim.rig.SimRig` (the world in torque mode behind the three wire-level fakes). Modules are
+imported lazily so `import tasa_data.sim` stays cheap (and does not load MuJoCo).
 """
 
 __all__ = ["SimRig", "World", "generate_episode", "get_preset", "rollout", "write_dataset"]

@@ -41,8 +41,12 @@ class GenerateConfig:
     profile: str = "default"
     # A fixed condition, e.g. --condition.diameter=0.7 --condition.angle=-20 (empty: all conditions in turn).
     condition: dict = field(default_factory=dict)
-    # Episodes simulated together (memory grows with it; speed too, up to a point).
-    batch_size: int = 50
+    # Episodes simulated together per chunk (one chunk per worker at a time).
+    batch_size: int = 25
+    # Processes simulating chunks side by side (the writer stays in this one); 1 simulates here.
+    workers: int = 1
+    # Object tasks: DART noise on the executed command (the expert's clean command is the action).
+    dart: bool = True
     # Also store the simulator's ground truth per episode (contact flags, noiseless forces).
     ground_truth: bool = True
     log_level: str = "INFO"
@@ -85,18 +89,21 @@ def generate_main(cfg: GenerateConfig) -> int:
 
     if not cfg.root:
         raise CliError("--root is required: the dataset folder to write, e.g. --root=data/sim_self_touch")
-    if cfg.episodes <= 0 or cfg.fps <= 0 or cfg.steps < 0 or cfg.batch_size <= 0:
-        raise CliError("--episodes, --fps and --batch_size must be positive and --steps >= 0")
+    if cfg.episodes <= 0 or cfg.fps <= 0 or cfg.steps < 0 or cfg.batch_size <= 0 or cfg.workers <= 0:
+        raise CliError("--episodes, --fps, --batch_size and --workers must be positive and --steps >= 0")
     _check(cfg.task, cfg.condition, cfg.preset, cfg.profile)
     t0 = time.perf_counter()
     out = write_dataset(
         cfg.root, cfg.task, cfg.episodes, steps=cfg.steps or None, fps=cfg.fps, seed=cfg.seed, preset=cfg.preset,
         profile=get_profile(cfg.profile), condition=cfg.condition or None, batch_size=cfg.batch_size,
-        ground_truth=cfg.ground_truth,
+        ground_truth=cfg.ground_truth, workers=cfg.workers, dart=cfg.dart,
     )  # fmt: skip
+    wall = time.perf_counter() - t0
+    steps = cfg.steps or get_task(cfg.task).episode_steps
     print(
-        f"wrote {int(out['episodes'])} {cfg.task} episodes to {cfg.root} in {time.perf_counter() - t0:.1f} s "
-        f"(simulate {out['generate_s']:.1f} s, write {out['write_s']:.1f} s)"
+        f"wrote {int(out['episodes'])} {cfg.task} episodes to {cfg.root} in {wall:.1f} s "
+        f"({out['episodes'] * steps / wall:.0f} frames/s; simulate {out['generate_s']:.1f} s, "
+        f"write {out['write_s']:.1f} s)"
     )
     return 0
 

@@ -2,7 +2,9 @@
 
 Shared by the batch generator (`tasa_data.sim.generate`, the operator drives the world) and the policy
 rollout (`tasa_data.sim.policy_rollout`, a policy drives it). Each tick records the measured joints, the
-baseline-subtracted taxels, the follower target in force (`world.q_cmd`) and the timing columns.
+baseline-subtracted taxels, the action (by default the follower target in force, `world.q_cmd`; a DART
+demonstration records the expert's clean command instead, and the executed target goes to the ground truth
+as `executed_action`) and the timing columns.
 """
 
 from __future__ import annotations
@@ -25,9 +27,8 @@ class EpisodeRecorder:
         self.fps = fps
         self.period_ns = round(1e9 / fps)
         prof = world.profile
-        zeros = np.zeros((world.batch, *prof.tactile_shape))
         # The XELA driver's baseline: an average of raw samples with the fingers free.
-        self.baseline = np.mean([world.sensor.read(zeros) for _ in range(_BASELINE_SAMPLES)], axis=0)
+        self.baseline = np.mean([world.free_raw() for _ in range(_BASELINE_SAMPLES)], axis=0)
         self._rows: dict[str, list[np.ndarray]] = {}
         self.k = 0
         self.last_tactile = np.zeros((world.batch, prof.n_tactile), dtype=np.float32)
@@ -35,15 +36,24 @@ class EpisodeRecorder:
     def _put(self, key: str, value: np.ndarray) -> None:
         self._rows.setdefault(key, []).append(value)
 
-    def tick(self) -> Observation:
-        """Record one frame at the current world state; returns the world's observation."""
+    def tick(self, action: np.ndarray | None = None) -> Observation:
+        """Record one frame at the current world state; returns the world's observation.
+
+        action (B, n): the label to record as `action` (a DART demonstration's clean expert command); the
+        target in force is then kept as ground truth `executed_action`. Default: the target in force.
+        """
         w, B = self.world, self.world.batch
-        obs = w.observe(sensor_dt=1.0 / self.fps)
+        obs = w.observe()
         tactile = (obs.raw - self.baseline).reshape(B, -1).astype(np.float32)
         self.last_tactile = tactile
         self._put("observation.state", obs.q.astype(np.float32))
         self._put("observation.tactile", tactile)
-        self._put("action", w.q_cmd.astype(np.float32))
+        in_force = w.q_cmd.astype(np.float32)
+        if action is None:
+            self._put("action", in_force)
+        else:
+            self._put("action", np.asarray(action, dtype=np.float32).reshape(B, -1))
+            self._put("executed_action", in_force)
         tick_ns = self.k * self.period_ns
         self._put(timing_key("tick"), np.full((B, 1), tick_ns, dtype=np.int64))
         for stream, age in _SAMPLE_AGE_MAX_NS.items():

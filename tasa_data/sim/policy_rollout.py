@@ -1,4 +1,4 @@
-"""A policy rolled out in the simulated world at the dataset rate (no wire), recorded like a dataset episode."""
+"""A policy rolled out in the simulated MuJoCo world at the dataset rate (no wire), recorded like a dataset episode."""
 
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ def rollout(world: World, policy_fn: PolicyFn, steps: int, fps: float = 10.0, re
     Each tick the policy sees the measured joints and the baseline-subtracted tactile vector (the dataset's
     `observation.state` / `observation.tactile`); its output is held as the follower target until the next
     tick. Uses episode 0 of the world's batch. Frames follow the dataset contract (timing columns included).
+    reset=True puts the world back at its start (object tasks: gripped and settled again); a fresh `World`
+    is already there, so pass reset=False to save that settle.
     """
     if reset:
         world.reset()
@@ -37,9 +39,7 @@ def rollout(world: World, policy_fn: PolicyFn, steps: int, fps: float = 10.0, re
     for _ in range(steps):
         obs = rec.tick()  # records the target in force at the tick (the previous policy output)
         q_cmd = np.asarray(policy_fn(obs.q[0], rec.last_tactile[0]), dtype=np.float64)
-        q_cmd = np.broadcast_to(q_cmd, world.q.shape)
-        for _ in range(per_tick):
-            world.step(q_cmd)
+        world.step(np.broadcast_to(q_cmd, world.q.shape), world_steps=per_tick)
     frames, gt = rec.finish()
     succ = world.success()
     return Rollout(

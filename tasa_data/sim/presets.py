@@ -2,7 +2,8 @@
 
 A preset is a frozen dataclass; `get_preset("default")` is a clean rig, `get_preset("hard")` a noisier
 one (more sensor noise and drift, dropouts, a shakier operator, sloppier placement). Override single
-fields with `dataclasses.replace(get_preset("default"), mu=0.3)`. Units are SI unless a name says
+fields with `dataclasses.replace(get_preset("default"), noise_z_counts=10.0)`. The MuJoCo model's own
+constants (pads, friction, stepping) are `tasa_data.sim.mujoco.model.MujocoParams`. Units are SI unless a name says
 otherwise (counts are raw uSkin counts).
 """
 
@@ -18,32 +19,19 @@ class SimPreset:
     name: str = "default"
 
     # ----- world stepping -----
-    dt_s: float = 0.005  # world step (200 Hz): joint settle, contact, objects
+    dt_s: float = 0.005  # world step (200 Hz): a whole number of MuJoCo physics steps
     command_hz: float = 100.0  # rate at which the teleop loop updates the follower target (held in between)
 
-    # ----- follower joint dynamics: a compliant PD settle (quasi-static, first order) -----
-    # tau_pd = kp (q_cmd - q), saturated at the profile's PWM caps / pwm_per_nm; b qdot = tau_pd + tau_contact.
+    # ----- follower: the hand's PD loop (MuJoCo's position servos in the generator and the rollouts) -----
+    # tau = kp (q_cmd - q) - kd qdot, saturated at the profile's PWM caps / pwm_per_nm.
     kp_nm_per_rad: float = 1.0  # PD stiffness (an Allegro kp of 1200 PWM/rad at 1200 PWM per N m)
-    damping_nms_per_rad: float = 0.06  # viscous settle: free-motion time constant b / kp = 60 ms
+    damping_nms_per_rad: float = 0.06  # the servo's kv (free-motion time constant kv / kp = 60 ms)
     pwm_per_nm: float = 1200.0  # V4 at 12 V: PWM = torque * 1200 (hardware.md); caps the PD torque
 
-    # ----- contact (tip capsules, Hertz-like) -----
+    # ----- fingertip geometry and the taxel kernel -----
     capsule_length_m: float = 0.012  # length of the fingertip capsule's axis, ending at the tip centre
-    k_hertz: float = 3.0e4  # normal load F = k pen^1.5 (N, pen in m): soft silicone tips, ~2 N at 2 mm
-    hunt_crossley_s_per_m: float = 0.5  # contact damping F *= (1 + 1.5 alpha pen_dot), keeps stepping stable
-    mu: float = 0.5  # Coulomb friction coefficient tip-tip (shear from relative tangential velocity)
-    slip_velocity_mps: float = 0.002  # regularised Coulomb: shear = mu Fn tanh(|v_t| / this)
     sigma_taxel_m: float = 0.004  # Gaussian spread of a contact load over taxels
-    palm_contact: bool = False  # also push tips out of the palm box (force only on joints, not on taxels)
-    k_palm: float = 3.0e4  # Hertz constant of the tip-palm contact when enabled
-
-    # ----- simulated rig (the world behind the fakes) -----
-    # The fake hand holds the contact torque for a whole period, so the rig adds contact as a constraint
-    # (motor push into a contact cancelled, approach damped) with the clipped penalty torque on top.
-    rig_constraint_damping_nms_per_rad: float = 0.03  # below the fake's inertia / period (2e-4 / 3e-3)
-    rig_joint_damping_nms_per_rad: float = 0.02  # the simulated hand's joint damping (its default 0.01 lets a
-    # finger that slips off a hard press snap through at >20 rad/s; geared Allegro joints are more damped)
-    rig_torque_limit_nm: float = 0.05  # the penalty torque passed to the fake hand is clipped to this per joint
+    palm_contact: bool = False  # also let the tips touch the palm box (self-touch ground truth)
 
     # ----- taxel placement on the tip (the profile's 2-D layout mapped onto the sphere + cylinder) -----
     taxel_pitch_m: float = 0.0055  # arc distance between neighbouring taxels on the curved tip
@@ -79,19 +67,17 @@ class SimPreset:
     open_gap_m: float = 0.03  # free poses keep the tip surfaces at least this far apart
     start_open_s: float = 1.0  # each episode starts with the fingers open and still (baseline capture)
 
-    # ----- object tasks: scripted demonstration and physics -----
+    # ----- object tasks: grasp, placement and the expert operator -----
     grip_squeeze_m: float = 0.015  # commanded overshoot of the pinch onto the held object
-    hold_force_n: float = 0.15  # grip normal force below which the object counts as released
-    grip_mu: float = 0.6  # tip-object friction: the push the grasp resists is grip_mu * 2 * Fn
-    k_block_n_per_m: float = 2000.0  # stiffness of a blocked object against the target's rim
-    place_sigma_m: float = 0.0004  # target placement jitter per trial (each lateral axis)
-    operator_pos_sigma_m: float = 0.00035  # operator's positioning error per lateral axis
-    operator_ang_sigma_deg: float = 1.5  # operator's orientation error at 0 deg
-    operator_ang_per_20deg: float = 1.5  # extra orientation error per 20 deg of target angle
-    grasp_ang_sigma_deg: float = 1.6  # in-hand angle error of the held object for a 1 mm lead (scales 1/d)
-    perceive_frac: float = 0.5  # share of the in-hand error the operator sees and corrects
-    lead_break_n: float = 0.9  # rim force that breaks a 1 mm lead (strength scales with d^3)
-    chamfer_m: float = 0.0005  # lead-in chamfer of the opening / slot: a small miss can still centre in
+    hold_force_n: float = 0.15  # grip normal force of both pads below which the object counts as released
+    place_sigma_m: float = 0.0004  # fixture placement jitter per trial (each lateral axis)
+    expert_align_s: float = 0.5  # the expert aligns the object on the fixture's axis for this long
+    expert_speed_m_s: float = 0.01  # then inserts at this speed along the axis
+    expert_gain: float = 0.15  # share of the task-space error corrected per command tick
+    expert_damping: float = 1e-5  # damped least squares regulariser (m^2)
+    expert_orient_scale_m: float = 0.03  # weight of orientation against position in the expert's error
+    dart_sigma_rad: float = 0.003  # DART: stationary sigma of the noise on the executed command, per joint
+    dart_tau_s: float = 0.3  # DART: time constant of that noise (Ornstein-Uhlenbeck)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,11 +96,7 @@ HARD_PRESET = replace(
     tremor_amp_rad=0.007,
     wander_sigma_rad=0.018,
     place_sigma_m=0.0007,
-    operator_pos_sigma_m=0.0005,
-    operator_ang_sigma_deg=2.2,
-    operator_ang_per_20deg=2.2,
-    grasp_ang_sigma_deg=2.2,
-    mu=0.7,
+    dart_sigma_rad=0.006,
 )
 
 PRESETS: dict[str, SimPreset] = {"default": DEFAULT_PRESET, "hard": HARD_PRESET}

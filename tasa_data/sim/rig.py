@@ -1,15 +1,24 @@
-"""The simulated rig: the world behind the three wire-level fakes, so the real drivers run unchanged.
+"""The simulated rig: the MuJoCo world behind the three wire-level fakes, so the real drivers run unchanged.
 
-`SimRig` owns a fake Dynamixel chain (the leader, moved by the simulated operator through the leader
-calibration's `follower_to_counts`), a `SimulatedAllegro` on its own virtual CAN channel (its joint
-dynamics include the world's contact torque through `set_external_torque`), and a `FakeXelaServer`
-whose frames are the world's taxel counts for the simulated hand's true joints. The recorder builds its
-drivers from `leader_config()` + `leader_serial()`, `allegro_config()` and `xela_config()` exactly as for a
-real rig, and reads the simulator's ground truth beside them (`ground_truth()`, or `ground_truth_at(t_ns)`
-for the entry current at a past instant, e.g. a tick's, when the reading thread runs late).
+`SimRig` owns a fake Dynamixel chain (the leader, moved by the operator through the leader calibration's
+`follower_to_counts`), a `SimulatedAllegro` on its own CAN link or virtual channel, and a `FakeXelaServer`
+whose frames are the world's taxel counts. The recorder builds its drivers from `leader_config()` +
+`leader_serial()`, `allegro_config()` and `xela_config()` exactly as for a real rig, and reads the
+simulator's ground truth beside them (`ground_truth()`, or `ground_truth_at(t_ns)` for the entry current at
+a past instant, e.g. a tick's, when the reading thread runs late).
 
-Threads (owned and stopped by the rig): `sim-world` steps objects and the sensor at the tactile rate,
-`sim-operator` keeps the operator's plan ahead of real time; the fakes run their own.
+One integrator: the joints are MuJoCo's. The world runs in torque mode (`MujocoWorld(mode="torque")`);
+the simulated hand hands it the motor torque of the PWM the driver's PD loop sent (`set_dynamics`), held
+over each interval the hand integrates, and reports back the world's joint state. So the driver's own PD
+loop (in its process, over the CAN link) closes on MuJoCo's joints, contact and objects included.
+
+The operator stays a person at the leader: self-touch has the planned operator (`Operator`), object tasks
+the expert (`tasa_data.sim.expert.Expert`, no DART noise: a recorded session is a person's demonstration),
+which reads the world's state and moves the leader.
+
+Threads (owned and stopped by the rig): `sim-world` reads the taxels and the ground truth at the tactile
+rate (and runs the object expert), `sim-operator` keeps the self-touch plan ahead of real time; the fakes
+run their own, and the hand's thread steps the world.
 """
 
 from __future__ import annotations
@@ -29,10 +38,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tasa_data.datasets.tasks import get_task
-from tasa_data.hand import DEFAULT_PROFILE, PWM_GLOBAL_MAX, HandProfile
+from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 from tasa_data.sim.operator import Operator
 from tasa_data.sim.presets import SimPreset, get_preset
-from tasa_data.sim.world import World
+from tasa_data.sim.streams import episode_rng
 
 if TYPE_CHECKING:
     from tasa_data.drivers.allegro.can_link import CanLinkBus
@@ -49,7 +58,7 @@ _GT_HISTORY_S = 4.0
 
 
 class SimRig:
-    """A simulated TaSA rig: leader, Allegro and XELA fakes driven by one simulated world."""
+    """A simulated TaSA rig: leader, Allegro and XELA fakes driven by one MuJoCo world."""
 
     def __init__(
         self,
@@ -65,7 +74,7 @@ class SimRig:
         self.preset = get_preset(preset)
         self.profile = profile
         self.seed = int(seed)
-        self._lock = threading.RLock()  # guards the world (objects, sensor) against the fakes' threads
+        self._lock = threading.RLock()  # guards the world against the fakes' threads
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._tmp = Path(tempfile.mkdtemp(prefix="tasa-simrig-"))
@@ -77,25 +86,33 @@ class SimRig:
         self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
         self._started = False
+        self._active_idx = list(profile.active_joint_indices)
+        self._cpu_s = 0.0  # CPU time the world took (stepping and readout), for stats()
+        self._sim_s = 0.0  # simulated time since start / the last reset
         self._build_world(self.seed)
         self._build_fakes()
 
     # ----- construction -----
     def _build_world(self, seed: int) -> None:
-        self.world = World(1, self.profile, self.preset, seeds=[seed], task=self.task.name, conditions=[self.condition])
-        self.world.reset()
-        self._demo = None
-        self._plan = np.asarray(self.world.q_cmd.copy())  # (K, n) follower targets at command_hz
-        self._plan_lock = threading.Lock()
-        if self.world.objects is not None:
-            from tasa_data.sim.objects import ScriptedDemo
+        from tasa_data.sim.mujoco.world import MujocoWorld
 
-            self._demo = ScriptedDemo(self.world, self.task.episode_steps / 10.0)
-            self._operator = None
+        self.world = MujocoWorld(self.task.name, self.condition, self.profile, self.preset, mode="torque", seed=seed)
+        self._expert = None
+        self._operator = None
+        if self.world.spec is not None:
+            from tasa_data.sim.expert import Expert
+
+            self._expert = Expert(self.world)  # gripped and settled at construction
+            self._plan = self.world.q_cmd[None].copy()
         else:
-            self._operator = Operator(self.profile, self.preset, self.world.rngs["operator"][0])
+            self._operator = Operator(self.profile, self.preset, episode_rng(seed, "operator"))
             self._plan = self._operator.plan(_PLAN_CHUNK_S, start=self.profile.home_pose)
+            self.world.reset(self._plan[0], seed=seed)
+        self._plan_lock = threading.Lock()
         self._target = self._plan[0].copy()  # the leader's current follower target
+        self._owed_s = 0.0  # time the hand integrated that is not yet a whole physics step
+        self._q16 = self.profile.expand_targets(self.world.q)
+        self._qd16 = np.zeros_like(self._q16)
         self._t0 = time.monotonic()
         zeros = np.zeros((1, *self.profile.tactile_shape))
         self._raw = self.world.sensor.read(zeros)[0]
@@ -130,14 +147,9 @@ class SimRig:
             self._link_bus = CanLinkBus(self._hand_socket)
         self.allegro = SimulatedAllegro(
             self.channel, interface="virtual", handedness=prof.handedness, profile=prof,
-            initial_q=prof.expand_targets(self.world.q[0]), seed=self.seed,
-            damping=self.preset.rig_joint_damping_nms_per_rad, bus=self._link_bus,
+            initial_q=self._q16, seed=self.seed, bus=self._link_bus,
         )  # fmt: skip
-        self._nm_per_pwm = self.allegro.max_torque_nm / PWM_GLOBAL_MAX
-        self._tau_motor: np.ndarray = np.zeros(
-            prof.n_joints
-        )  # cached by sim-world: the hand's lock is held in the callback
-        self.allegro.set_external_torque(self._external_torque)
+        self.allegro.set_dynamics(self._dynamics)
         self.xela = FakeXelaServer(
             layout="per_tip", rate_hz=self.preset.tactile_hz, source=self._xela_source, profile=prof, seed=self.seed
         )
@@ -146,7 +158,7 @@ class SimRig:
     def _leader_counts(self, t: float) -> list[int]:
         if self._operator_enabled:
             with self._plan_lock:
-                if self._demo is not None:
+                if self._expert is not None:
                     target = self._target
                 else:
                     k = int((t - self._t0) * self.preset.command_hz)
@@ -154,45 +166,25 @@ class SimRig:
                 self._target = target
         return [int(c) for c in self.calibration.follower_to_counts(self._target)]
 
-    def _active(self, v16: np.ndarray) -> np.ndarray:
-        return np.asarray(v16, dtype=np.float64)[list(self.profile.active_joint_indices)]
+    def _dynamics(self, tau16: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The hand's integrator hook (its thread, its lock held): step the world dt under the motor torque.
 
-    def _external_torque(self, q16: np.ndarray, qdot16: np.ndarray) -> np.ndarray:
-        """Contact torque for the simulated hand's integrator, which holds it constant for a whole period.
-
-        A stiff penalty force held for 3 ms (or longer on a loaded host) pumps energy into the joints, so
-        the rig treats contact as a constraint: the part of the motor torque that pushes into a contact is
-        cancelled, approach velocity along the contact is damped, and the (clipped) penalty torque rides on
-        top so q_cmd - q still carries the contact load.
+        Whole physics steps only; the remainder is carried to the next call, so world time follows the hand's.
         """
-        q, qd = self._active(q16)[None], self._active(qdot16)[None]
-        # The PWM being integrated right now: read from the calling thread (it holds the hand's lock, so the
-        # public `pwm` property would deadlock); falls back to sim-world's cached copy.
-        pwm = getattr(self.allegro, "_pwm", None)
-        tau_m = self._tau_motor if pwm is None else self._active(pwm) * self._nm_per_pwm
+        c0 = time.thread_time()
         with self._lock:
             w = self.world
-            st = w.kin.fk(q)
-            c = w.contact.evaluate(st, qd, with_taxels=False)
-            tau, cons = c.tau.copy(), list(c.constraints)
-            if w.objects is not None:
-                t_o, _ = w.objects.joint_load(st)
-                tau += t_o
-                cons.append(w.objects.grip_constraint(st))
-        lim = self.preset.rig_torque_limit_nm
-        tau = np.clip(tau[0], -lim, lim)
-        for hit, grad in cons:
-            if not hit[0]:
-                continue
-            g = grad[0]
-            gg = max(float(g @ g), 1e-12)
-            push = float(g @ (tau_m + tau))  # > 0 opens the contact
-            closing = float(g @ qd[0])
-            lam = max(0.0, -push) - self.preset.rig_constraint_damping_nms_per_rad * min(0.0, closing)
-            tau = tau + lam * g / gg
-        out = np.zeros(len(q16))
-        out[list(self.profile.active_joint_indices)] = tau
-        return out
+            self._owed_s += dt
+            n = int(self._owed_s / w.params.timestep_s + 1e-9)
+            if n > 0:
+                self._owed_s -= n * w.params.timestep_s
+                w.step(torque=np.asarray(tau16, dtype=np.float64)[self._active_idx], physics_steps=n)
+                self._sim_s += n * w.params.timestep_s
+                self._q16[self._active_idx] = w.q
+                self._qd16[self._active_idx] = w.qdot
+            q, qd = self._q16.copy(), self._qd16.copy()
+            self._cpu_s += time.thread_time() - c0
+        return q, qd
 
     def _xela_source(self, t: float) -> np.ndarray:
         return self._raw
@@ -201,29 +193,18 @@ class SimRig:
     def _world_loop(self) -> None:
         period = 1.0 / self.preset.tactile_hz
         next_t = time.monotonic()
-        last = next_t
         while not self._stop.is_set():
-            now = time.monotonic()
-            dt = min(max(now - last, 1e-4), 0.05)
-            last = now
-            # Read the hand before taking the world lock: the hand's thread holds its own lock while it asks
-            # for the contact torque (which takes the world lock), so the other order would deadlock.
-            q, qdot = self._active(self.allegro.q)[None], self._active(self.allegro.qdot)[None]
-            self._tau_motor = self._active(self.allegro.pwm) * self._nm_per_pwm
+            c0 = time.thread_time()
             with self._lock:
-                w = self.world
-                w.q, w.qdot = q, qdot
-                w.t = now - self._t0
-                if w.objects is not None:
-                    w.objects.update(w.kin.fk(w.q), dt)
-                obs = w.observe(sensor_dt=dt)
-                if self._demo is not None and self._operator_enabled:
-                    target = self._demo.command(w, w.t)
+                obs = self.world.observe()
+                if self._expert is not None and self._operator_enabled:
+                    target = self._expert.command()
                     with self._plan_lock:
-                        self._target = np.asarray(target[0]).copy()
-                self._raw = obs.raw[0]
+                        self._target = target
+                self._raw = obs.raw
                 self._gt = self._ground_truth_of(obs)
                 self._gt_history.append(self._gt)
+                self._cpu_s += time.thread_time() - c0
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -0.5:  # far behind (a loaded host): skip ahead instead of bursting
@@ -234,11 +215,12 @@ class SimRig:
         while not self._stop.wait(1.0):
             if self._operator is None:
                 continue
+            operator = self._operator
             with self._plan_lock:
                 left = len(self._plan) / self.preset.command_hz - (time.monotonic() - self._t0)
                 last = self._plan[-1].copy()
             if left < _PLAN_AHEAD_S:
-                more = self._operator.plan(_PLAN_CHUNK_S, start=last)
+                more = operator.plan(_PLAN_CHUNK_S, start=last)
                 with self._plan_lock:
                     self._plan = np.concatenate([self._plan, more])
 
@@ -251,13 +233,15 @@ class SimRig:
                 "external_contact": np.zeros(tips, dtype=bool),
                 "self_force": np.zeros(n, dtype=np.float32),
                 "external_force": np.zeros(n, dtype=np.float32),
+                "self_force_n": np.zeros(tips, dtype=np.float32),
                 "timestamp_ns": time.monotonic_ns(),
             }
         return {
-            "contact": obs.contact[0].copy(),
-            "external_contact": obs.external_contact[0].copy(),
-            "self_force": obs.self_counts[0].reshape(n).astype(np.float32),
-            "external_force": obs.external_counts[0].reshape(n).astype(np.float32),
+            "contact": obs.taxels.self_contact.copy(),
+            "external_contact": obs.taxels.external_contact.copy(),
+            "self_force": obs.self_counts.reshape(n).astype(np.float32),
+            "external_force": obs.external_counts.reshape(n).astype(np.float32),
+            "self_force_n": obs.taxels.self_normal_n.astype(np.float32),
             "timestamp_ns": time.monotonic_ns(),
         }
 
@@ -269,6 +253,7 @@ class SimRig:
         self.xela.start()
         self.allegro.start()
         self._t0 = time.monotonic()
+        self._wall0, self._cpu_s, self._sim_s = time.monotonic(), 0.0, 0.0
         for name, fn in (("sim-world", self._world_loop), ("sim-operator", self._operator_loop)):
             th = threading.Thread(target=fn, name=name, daemon=True)
             th.start()
@@ -360,10 +345,21 @@ class SimRig:
         self.seed = self.seed + 1 if seed is None else int(seed)
         with self._lock, self._plan_lock:
             self._build_world(self.seed)
-            q0 = self.world.q[0].copy()
-        if self.world.objects is not None:
-            # Outside the world lock: the hand's thread holds its own lock while it asks for contact torque.
-            self.allegro.set_q(self.profile.expand_targets(q0))
+            q16 = self._q16.copy()
+        # Outside the world lock: the hand's thread holds its own lock while it steps the world.
+        self.allegro.set_q(q16)
+
+    def stats(self) -> dict[str, float]:
+        """Since start: simulated s, wall s, the world's CPU s (stepping + readout) and the real-time factor
+        (simulated s per CPU s: the headroom on one core)."""
+        with self._lock:
+            wall = time.monotonic() - getattr(self, "_wall0", time.monotonic())
+            return {
+                "sim_s": self._sim_s,
+                "wall_s": wall,
+                "world_cpu_s": self._cpu_s,
+                "realtime_factor": self._sim_s / max(self._cpu_s, 1e-9),
+            }
 
     def set_operator_enabled(self, enabled: bool) -> None:
         """Off: the leader holds still where it is (policy rollouts command the hand directly)."""
@@ -372,5 +368,4 @@ class SimRig:
     def success(self) -> bool | None:
         """The object task's success predicate so far (None for self-touch)."""
         with self._lock:
-            s = self.world.success()
-        return None if s is None else bool(s[0])
+            return None if self.world.spec is None else bool(self.world.success)

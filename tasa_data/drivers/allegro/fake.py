@@ -8,8 +8,9 @@ its 16 joints from the PWM it receives:
     torque_i = pwm_i / 1200 * max_torque_nm + external_i(q, qdot)        [N m]
     inertia * qddot_i = torque_i - damping * qdot_i                       (no gravity, no friction)
 
-with the joint limits of its handedness as hard stops (the joint stops dead at a limit). SYSTEM_OFF zeroes
-the motor torque. Defaults (0.7 N m at PWM 1200, 2e-4 kg m^2, 0.01 N m s/rad) make the vendor's gains
+with the joint limits of its handedness as hard stops (the joint stops dead at a limit), unless an outside
+integrator takes over (`set_dynamics`: the simulated world moves the joints under the motor torque). SYSTEM_OFF
+zeroes the motor torque. Defaults (0.7 N m at PWM 1200, 2e-4 kg m^2, 0.01 N m s/rad) make the vendor's gains
 (kp 600, kd 15) settle in about 0.2 s. It streams at 3 ms in real time on a lightly loaded host; its own
 `stream_stats()` says how many periods it was late.
 
@@ -37,6 +38,7 @@ from tasa_data.drivers.allegro import protocol as proto
 from tasa_data.hand import DEFAULT_PROFILE, JOINTS_PER_FINGER, PWM_GLOBAL_MAX, HandProfile
 
 ExternalTorque = Callable[[npt.NDArray[np.float64], npt.NDArray[np.float64]], npt.ArrayLike]
+Dynamics = Callable[[npt.NDArray[np.float64], float], tuple[npt.ArrayLike, npt.ArrayLike]]
 
 # Integration sub-step (s): small against the default dynamics' time constants and the 3 ms period.
 _SUBSTEP_S = 0.0005
@@ -112,6 +114,7 @@ class SimulatedAllegro:
         self._qd = np.zeros(self._n)
         self._pwm = np.zeros(self._n)
         self._ext: ExternalTorque | None = None
+        self._dyn: Dynamics | None = None
         self._rng = random.Random(seed)
         self._bus = bus
         self._own_bus = bus is None
@@ -184,6 +187,15 @@ class SimulatedAllegro:
     def set_external_torque(self, fn: ExternalTorque | None) -> None:
         """fn(q16, qdot16) -> tau16 (N m) added to the motor torque: the simulated world's contact."""
         self._ext = fn
+
+    def set_dynamics(self, fn: Dynamics | None) -> None:
+        """fn(motor_torque16 (N m), dt (s)) -> (q16, qdot16): an outside integrator moves the joints instead.
+
+        The simulated world (tasa_data.sim.rig) integrates the joints itself under the motor torque held over
+        dt; this hand then keeps no dynamics of its own (external torque, inertia, damping and hard stops
+        unused) and reports the state fn returns. None restores the built-in integrator.
+        """
+        self._dyn = fn
 
     @property
     def servo_on(self) -> bool:
@@ -281,6 +293,12 @@ class SimulatedAllegro:
         with self._lock:
             q, qd = self._q, self._qd
             motor = self._pwm * (self.max_torque_nm / PWM_GLOBAL_MAX)
+            dyn = self._dyn
+            if dyn is not None:  # an outside integrator (the simulated world) moves the joints
+                q_new, qd_new = dyn(motor.copy(), dt)
+                q[:] = np.asarray(q_new, dtype=np.float64)
+                qd[:] = np.asarray(qd_new, dtype=np.float64)
+                return
             ext = self._ext
             if ext is not None:
                 motor = motor + np.asarray(ext(q.copy(), qd.copy()), dtype=np.float64)

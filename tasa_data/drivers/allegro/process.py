@@ -58,6 +58,7 @@ from tasa_data.drivers.allegro.shm import (
     _TIF,
     SharedStateView,
     _Block,
+    remove_stale_blocks,
 )
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
@@ -181,17 +182,15 @@ class _SharedHand(AllegroHand):
 
 def _child_main(conn: Connection) -> None:
     """Entry point of the PD process: connect the hand, serve the pipe, turn the hand off when told or orphaned."""
-    config, profile, block_path, parent_pid, log_level = conn.recv()
+    config, profile, block_fd, parent_pid, log_level = conn.recv()
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s [allegro-pd-process] %(message)s")
     # Ctrl-C reaches the whole foreground process group: the caller decides when the hand stops.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    block = _Block(block_path, len(profile.all_joint_names))
-    # Both processes hold the mapping now and nobody opens it by name again: unlink it, so a caller killed
-    # by SIGKILL leaves no file in /dev/shm (the caller's own unlink then finds nothing, which is fine).
-    with contextlib.suppress(FileNotFoundError):
-        os.unlink(block_path)
+    # The caller unlinked the block's file when it made it; the block reaches this process as an inherited fd.
+    block = _Block("", len(profile.all_joint_names), fd=block_fd)
+    os.close(block_fd)  # the mapping keeps the memory
     hand = _SharedHand(config, profile, block)
     try:
         hand.connect()
@@ -325,7 +324,11 @@ class AllegroHandProcess(AllegroHand):
         if self._connected:
             return
         n = len(self.profile.all_joint_names)
+        remove_stale_blocks()  # left by an earlier version killed with SIGKILL
         self._block = _Block(_Block.new_path(), n, create=True)
+        block_fd = self._block.fd
+        if block_fd is None:  # a created block always keeps its fd
+            raise AllegroConnectError("the Allegro PD process's shared block has no file descriptor")
         self._snap_seen, self._snap_cache, self._remote_error = 0, None, None
         child_cfg = dataclasses.replace(self.config, pd_isolation="thread")
         mine, theirs = socket.socketpair()
@@ -333,13 +336,13 @@ class AllegroHandProcess(AllegroHand):
             # A fresh interpreter (not multiprocessing's spawn, which re-imports the caller's __main__).
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", __name__, str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),),
+                pass_fds=(theirs.fileno(), block_fd),
                 stdin=subprocess.DEVNULL,
             )
             theirs.close()
             self._conn = Connection(mine.detach())
             level = logging.getLogger().getEffectiveLevel()
-            self._conn.send((child_cfg, self.profile, self._block.path, os.getpid(), level))
+            self._conn.send((child_cfg, self.profile, block_fd, os.getpid(), level))
             timeout = _SPAWN_TIMEOUT_S + 4 * self.config.connect_timeout_s
             if not self._conn.poll(timeout):
                 raise AllegroConnectError(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import mmap
 import os
+import re
 import tempfile
 import time
 from typing import Any
@@ -24,19 +25,59 @@ _TGT, _Q, _QD, _PWM, _TIF, _N_VECS = 0, 1, 2, 3, 4, 5
 _INT_BYTES = _N_INTS * 8
 
 
+SHM_PREFIX = "tasa-allegro"
+_SHM_NAME_RE = re.compile(rf"^{SHM_PREFIX}-(\d+)-\d+$")
+
+
+def shm_dir() -> str:
+    """Where the shared block's file is made: /dev/shm when the system has it, else the temp folder."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_blocks(directory: str | None = None) -> list[str]:
+    """Unlink the shared-block files (`tasa-allegro-PID-*`) whose creating process is dead; the paths removed.
+
+    A block is unlinked as soon as it is made, so only a version before that, or a kill in the microseconds
+    between the two calls, leaves one; `AllegroHandProcess.connect` runs this before it makes its own.
+    """
+    base = directory or shm_dir()
+    removed = []
+    with contextlib.suppress(OSError):
+        for name in os.listdir(base):
+            m = _SHM_NAME_RE.match(name)
+            if m is None or _pid_alive(int(m.group(1))):
+                continue
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(base, name))
+                removed.append(os.path.join(base, name))
+    return removed
+
+
 class _Block:
-    """The shared memory: a small file in /dev/shm mapped by both processes; int64 slots, float64 vectors."""
+    """The shared memory: a small file in /dev/shm, unlinked as soon as it is made (so a process killed with
+    SIGKILL leaves nothing behind), mapped by both processes from its fd; int64 slots, float64 vectors."""
 
     def __init__(self, path: str, n: int, create: bool = False, fd: int | None = None) -> None:
         self.path, self.n = path, n
         size = _INT_BYTES + _N_VECS * n * 8
-        self.fd: int | None = None  # kept open by the creator, so other readers can map it after the unlink
+        self.fd: int | None = None  # kept open by the creator: the PD process maps the block from it
         if fd is not None:
             self._mm = mmap.mmap(fd, size)
         else:
             fd = os.open(path, os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0), 0o600)
             try:
                 if create:
+                    os.unlink(path)  # from here only the fd names it, as the recorder's SampleBoard does
                     os.ftruncate(fd, size)
                 self._mm = mmap.mmap(fd, size)
             except BaseException:
@@ -52,8 +93,7 @@ class _Block:
 
     @staticmethod
     def new_path() -> str:
-        base = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
-        return os.path.join(base, f"tasa-allegro-{os.getpid()}-{time.monotonic_ns()}")
+        return os.path.join(shm_dir(), f"{SHM_PREFIX}-{os.getpid()}-{time.monotonic_ns()}")
 
     def close(self, unlink: bool = False) -> None:
         # The numpy views must go before the mapping can be closed.

@@ -259,10 +259,13 @@ def _run_scan(cfg: XelaCheckConfig, profile: HandProfile, url: str) -> int:
             pump(time.monotonic() + cfg.refresh_s / 2)
             return scan.report()
 
-        _loop(cfg, render)
         if cfg.duration_s > 0:
-            pump(time.monotonic() + 0.05)
+            # One shot: keep reading for the whole duration, so the report shows the latest frame (frames left
+            # unread queue up in the socket, and a short read at the end would report one from its start).
+            pump(time.monotonic() + cfg.duration_s)
             print(scan.report())
+        else:
+            _loop(cfg, render)
     finally:
         ws_cm.__exit__(None, None, None)
     if not scan.frames:

@@ -3,7 +3,7 @@
 For each contact that involves an active fingertip geom, `mj_contactForce` gives the normal and friction
 force in the contact frame; rotated to world and signed for the tip (MuJoCo's contact normal points from
 geom1 to geom2 and the force acts on geom2), it is spread over that tip's taxels with the same Gaussian,
-facing-weighted kernel as the kinematic world (`ContactModel.taxel_load`, sigma from the preset), at the
+facing-weighted kernel (`contact.TaxelKernel.taxel_load`, sigma from the preset), at the
 taxel positions and sensor axes of `kinematics.taxel_surface` (the profile's layout wrapped around the tip
 at the preset's pitch, relative to the distal frame), placed by the tip site's pose. The patch is centred
 per finger where index-thumb pinches land in this model (`MujocoParams.taxel_patch_centres_deg`): the
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from tasa_data.sim.contact import ContactModel
+from tasa_data.sim.contact import TaxelKernel
 from tasa_data.sim.kinematics import TIP_RADIUS_M, HandKinematics, taxel_surface
 from tasa_data.sim.mujoco.model import HandModel, patch_centre_deg
 
@@ -61,7 +61,7 @@ class TaxelReadout:
     def __init__(self, hand: HandModel):
         self.hand = hand
         self.kin = HandKinematics(hand.profile, hand.preset)
-        self.contact = ContactModel(self.kin, hand.preset)
+        self.contact = TaxelKernel(hand.preset)
         self.n_tips = hand.profile.n_tips
         self.n_taxels = hand.profile.taxels_per_tip
         self._local = tip_taxel_geometry(hand)  # (tips, 4, taxels, 3) in the tip frames

@@ -41,7 +41,7 @@ from tasa_data.sim.mujoco.objects import (
 from tasa_data.sim.mujoco.taxels import TaxelFrame, TaxelReadout
 from tasa_data.sim.presets import SimPreset, get_preset
 from tasa_data.sim.sensor import TactileSensor
-from tasa_data.sim.world import episode_rng
+from tasa_data.sim.streams import episode_rng
 
 DROP_AFTER_S = 0.15  # an object not held this long counts as dropped (as in the kinematic world)
 

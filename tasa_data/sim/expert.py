@@ -1,0 +1,252 @@
+"""The expert operator of the object tasks: it acts on the world's state, and DART noise for its demonstrations.
+
+`Expert(world)` steers one `MujocoWorld` from what the simulator knows: the object's pose (its leading
+point and axes, as it sits in the grasp right now, slip included), the fixture's pose and the grip. It
+closes the loop on the object, not on the fingers: each control tick it reads where the object's leading
+point and axes are, and moves the follower target by a damped least-squares step of the grasp's task
+Jacobian toward
+
+- phase 1 (align, `preset.expert_align_s`): the leading point on the fixture's axis, `approach_gap` before
+  the entrance, the object's leading direction along the insertion axis, and for the coin and the clip
+  its face square to the slot or the sheet (a lead is round: its roll is free);
+- phase 2 (insert): the same line, the target depth growing at `preset.expert_speed_m_s` up to the task's
+  depth (lead end 4 mm deep, 60 % of the coin through the slot, 30 % of the clip on the sheet) plus a
+  margin; then hold there.
+
+The grip is kept by a separation target on the fingertips (the object's thickness less
+`preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings. The Jacobian maps
+joint motion to motion of the object as if it stuck in the pads (the object's pose in the pinch frame is
+re-read every tick, so a slip is seen and corrected, not assumed away).
+
+DART (Laskey et al. 2017): a demonstration executes the expert's command plus noise (`DartNoise`, an
+Ornstein-Uhlenbeck process per joint, `preset.dart_sigma_rad`, `preset.dart_tau_s`) and records the
+expert's clean command as the action. The expert then corrects the disturbance it meets, so the data holds
+corrective examples, and the labels stay what the expert wanted.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from tasa_data.sim.mujoco.objects import leading_point, object_axes
+from tasa_data.sim.mujoco.world import MujocoWorld
+
+_FD_STEP_RAD = 1e-4
+# Where the task Jacobian is taken, per task (chosen by trial on the training cells): a thin lead creeps and
+# turns in the grip, and is steered best from the measured pinch; the coin and the clip, held flat between
+# the pads, from the commanded one (the measured pinch's Jacobian makes their face alignment oscillate).
+_JACOBIAN_AT_MEASURED = {"pencil": True, "coin": False, "clip": True}
+# How much of the object's measured orientation error the expert corrects per tick, against its position
+# error: fully for the lead's axis; slowly for the coin's and the clip's face (held flat between the pads,
+# their face turns with the pads' compliance, and a fast correction makes it oscillate).
+_CLIP_ALONG_GAIN = 0.1
+_ORIENTATION_GAIN = {"pencil": 1.0, "coin": 0.2, "clip": 1.0}
+_MAX_STEP_RAD = 0.02  # largest change of the target in one control tick (norm over the joints)
+_DEPTH_MARGIN_M = 0.002  # the lead goes this much deeper than the predicate needs
+_SHARE_MARGIN = 0.08
+_GUIDED_DEPTH_M = 0.001  # past the entrance by this much, the fixture guides the object
+_ENTRY_ZONE_M = 0.002  # within this of the entrance the expert slows down (tight fixtures)
+_BLOCKED_M = 0.0015  # the object lags the wanted depth by this much: blocked on the rim, back off and realign
+_BACKOFF_M = 0.002  # how far before the entrance it backs off to
+_TIGHT_LEAD_M = 0.0005  # a tight fixture: the wanted depth leads the object by at most this before it is in
+
+
+class TipKinematics:
+    """Fingertip frames of a `MujocoWorld`'s hand at any joints, from MuJoCo's own kinematics (a scratch MjData)."""
+
+    def __init__(self, world: MujocoWorld):
+        self.model, self.hand = world.model, world.hand
+        self.data = mujoco.MjData(world.model)
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tip_pos (B, tips, 3), tip_rot (B, tips, 3, 3)) at joints q (B, n)."""
+        d, ids = self.data, self.hand.tip_site_ids
+        pos = np.empty((len(q), len(ids), 3))
+        rot = np.empty((len(q), len(ids), 3, 3))
+        for b, qb in enumerate(q):
+            d.qpos[self.hand.qpos_adr] = qb
+            mujoco.mj_kinematics(self.model, d)
+            pos[b] = d.site_xpos[ids]
+            rot[b] = d.site_xmat[ids].reshape(-1, 3, 3)
+        return pos, rot
+
+
+def pinch_frames(
+    world: MujocoWorld, q: np.ndarray, fk: TipKinematics | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(m (B, 3), R (B, 3, 3), separation (B,)) of the index-thumb pinch at joints q (B, n).
+
+    m is mid-gap between the pads, R's columns are u (thumb -> index), w (the index link axis square to u)
+    and v = u x w; separation is the gap between the tip surfaces.
+    """
+    kin, i, j = world.kin, world.i_idx, world.i_thb
+    if fk is None:
+        st = kin.fk(q)
+        tip_pos, tip_rot = st.tip_pos, st.tip_rot
+    else:
+        tip_pos, tip_rot = fk(q)
+    cI, cT = tip_pos[:, i], tip_pos[:, j]
+    d = np.linalg.norm(cI - cT, axis=-1)
+    u = (cI - cT) / np.maximum(d, 1e-12)[:, None]
+    rI, rT = kin.tip_radius[i], kin.tip_radius[j]
+    m = cT + (rT + 0.5 * (d - rI - rT))[:, None] * u
+    z = tip_rot[:, i, :, 2]
+    w = z - np.einsum("bi,bi->b", z, u)[:, None] * u
+    w /= np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), 1e-12)
+    return m, np.stack([u, w, np.cross(u, w)], axis=-1), d - rI - rT
+
+
+def insertion_axes(task: str, fixture_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(e, n): the fixture's insertion axis and the normal the object's face must be square to."""
+    if task == "clip":  # the sheet has the clip's axes: x along the insertion, z through the sheet
+        return fixture_rot[:, 0], fixture_rot[:, 2]
+    return fixture_rot[:, 2], fixture_rot[:, 1]  # pencil bore and coin slot: z in, y the grip normal
+
+
+class Expert:
+    """Acts on one object-task `MujocoWorld`'s state: align on the fixture's axis, insert, hold."""
+
+    def __init__(self, world: MujocoWorld):
+        if world.spec is None:
+            raise ValueError("the expert demonstrates object tasks; self-touch has the operator")
+        self.world = world
+        self.spec = world.spec
+        p, op = world.preset, world.object_params
+        self.preset = p
+        self.q_cmd = world.q_cmd.copy()  # the expert's clean command (the grip at reset)
+        self.sep_star = self.spec.thickness - p.grip_squeeze_m
+        # Orientation rows: the leading axis (pencil, clip) and the face normal (coin, clip). A lead is round
+        # (its roll is free); a coin is a disc (a turn in its own plane changes nothing: its centre is steered).
+        self.use_axis = self.spec.task != "coin"
+        self.use_face = self.spec.task == "coin"
+        self.rows = [0, 1, 2, *([3, 4, 5] if self.use_axis else []), *([6, 7, 8] if self.use_face else []), 9]
+        if self.spec.task == "pencil":
+            self.depth_goal = op.insert_depth_m + _DEPTH_MARGIN_M
+        elif self.spec.task == "coin":
+            self.depth_goal = (op.coin_inside_frac + _SHARE_MARGIN) * 2 * self.spec.dims["radius"]
+        else:
+            self.depth_goal = (op.clip_on_frac + _SHARE_MARGIN) * self.spec.dims["length"]
+        self.start_depth = -0.7 * op.approach_gap_m
+        self.goal = self.start_depth  # the wanted depth of the leading point past the entrance (m)
+        self.hold_depth: float | None = None
+        self.retries = 0
+        # Alignment the expert waits for before entering: the lateral error across the tight direction and
+        # the tilt, both well inside the fixture's clearance.
+        if self.spec.task == "pencil":
+            clearance = (self.spec.dims["opening"] - self.spec.thickness) / 2
+            self.tilt_tol = np.deg2rad(4.0)
+        elif self.spec.task == "coin":
+            clearance = (self.spec.dims["slot"][1] - self.spec.thickness) / 2
+            self.tilt_tol = np.deg2rad(3.0)  # a coin tilted 3 deg still passes the 2 mm slot in its 2 mm plate
+        else:
+            clearance = op.clip_gap_m / 2 - op.sheet_thickness_m / 2
+            self.tilt_tol = np.deg2rad(3.0)
+        self.lateral_tol = 0.6 * clearance
+        # A tight fixture (the coin's 0.25 mm) is entered at a third of the speed.
+        self.entry_slowdown = 3.0 if clearance < 0.0005 else 1.0
+        self.fk = TipKinematics(world)
+        self.jacobian_at_measured = _JACOBIAN_AT_MEASURED[self.spec.task]
+        self.orientation_gain = _ORIENTATION_GAIN[self.spec.task]
+        n = len(self.q_cmd)
+        self._probe = np.vstack([np.zeros(n), _FD_STEP_RAD * np.eye(n)])
+
+    def advance_goal(self, t: float, depth: float, lateral: float, tilt: float) -> float:
+        """Move the wanted depth on: hold while aligning, slow near the entrance, back off when blocked."""
+        p = self.preset
+        dt = 1.0 / p.command_hz
+        if self.goal - depth > _BLOCKED_M and -_ENTRY_ZONE_M / 2 < depth < _GUIDED_DEPTH_M:
+            self.goal = min(depth, 0.0) - _BACKOFF_M  # stuck on the rim: back off, realign, try again
+            self.retries += 1
+        aligned = lateral <= self.lateral_tol and tilt <= self.tilt_tol
+        if t >= p.expert_align_s and (aligned or depth > _GUIDED_DEPTH_M):
+            speed = p.expert_speed_m_s / (self.entry_slowdown if abs(depth) < _ENTRY_ZONE_M else 1.0)
+            self.goal = min(self.goal + speed * dt, self.depth_goal)
+        if self.entry_slowdown > 1.0 and -_ENTRY_ZONE_M / 2 < depth < _GUIDED_DEPTH_M:
+            # A tight fixture is never pressed hard before the object is in: the wanted depth stays close to
+            # where the object is, so a rim contact does not pry it out of the grip while it realigns.
+            self.goal = min(self.goal, depth + _TIGHT_LEAD_M)
+        return self.goal
+
+    def _task(self, q: np.ndarray, lead_local: np.ndarray, axes_local: np.ndarray) -> np.ndarray:
+        """(B, 10): leading point, scaled leading axis, scaled face normal and tip separation for joints q."""
+        m, R, sep = pinch_frames(self.world, q, self.fk)
+        lead = m + np.einsum("bij,j->bi", R, lead_local)
+        ax = np.einsum("bij,kj->bki", R, axes_local).reshape(len(q), -1) * self.preset.expert_orient_scale_m
+        return np.hstack([lead, ax, sep[:, None]])
+
+    def command(self) -> np.ndarray:
+        """The expert's next follower target (n,) from the world's state now (call at the command rate)."""
+        w, p = self.world, self.preset
+        st = w.object_state()
+        a, u, _ = object_axes(self.spec, st.object_rot)
+        e, n_face = insertion_axes(self.spec.task, st.fixture_rot)
+        # The steered point: the leading point; for the coin (a disc: its turn in its own plane changes
+        # nothing) the point of its rim foremost along the insertion axis, whatever the turn.
+        if self.spec.task == "coin":
+            in_face = e - (e @ u) * u
+            lead = st.object_pos + self.spec.dims["radius"] * in_face / max(float(np.linalg.norm(in_face)), 1e-9)
+        else:
+            lead = leading_point(self.spec, st.object_pos, st.object_rot)
+        # The object's pose in the pinch frame of the measured joints: it moves with the pads while it sticks.
+        m, R, _ = pinch_frames(w, w.q[None], self.fk)
+        lead_local = R[0].T @ (lead - m[0])
+        axes_local = np.stack([R[0].T @ a, R[0].T @ u])
+        rel = lead - st.fixture_pos
+        depth = float(e @ rel)
+        if self.spec.task == "pencil":
+            lateral = float(np.linalg.norm(rel - (e @ rel) * e))
+            tilt = float(np.arccos(np.clip(a @ e, -1.0, 1.0)))
+        else:
+            lateral = abs(float(n_face @ rel))
+            tilt = float(np.arccos(np.clip(abs(n_face @ u), -1.0, 1.0)))
+        goal = self.advance_goal(w.t, depth, lateral, tilt)
+        if w.success or self.hold_depth is not None:
+            # Done: hold where the object is (never push a seated object further).
+            self.hold_depth = min(goal, depth) if self.hold_depth is None else self.hold_depth
+            goal = self.hold_depth
+        lead_star = st.fixture_pos + goal * e
+        s = p.expert_orient_scale_m
+        u_star = n_face * np.sign(n_face @ u or 1.0)
+        # The object's motion per joint motion (the object taken as stuck in the pads) about the measured joints
+        # or about the command (`_JACOBIAN_AT`); the grip's separation always about the command (what the PD
+        # loop squeezes toward).
+        Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
+        X = self._task(w.q[None] + self._probe, lead_local, axes_local) if self.jacobian_at_measured else Xc
+        J = ((X[1:] - X[0]) / _FD_STEP_RAD).T  # (10, n)
+        J[-1] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
+        err = np.hstack([lead_star - lead, s * (e - a), s * (u_star - u), self.sep_star - Xc[0, -1]])
+        err[3:9] *= self.orientation_gain
+        if self.spec.task == "clip":
+            # Along the sheet's edge the clip may go anywhere (the predicate does not care): it is steered there
+            # slowly, so the grip does not turn it.
+            s_edge = st.fixture_rot[:, 1]
+            err[:3] -= (1.0 - _CLIP_ALONG_GAIN) * (s_edge @ err[:3]) * s_edge
+        if depth > _GUIDED_DEPTH_M:
+            # In the fixture: it guides the object. Push along the axis only; correcting the pose against the
+            # fixture's walls would pry the object out of the grasp.
+            err[:3] = (e @ err[:3]) * e
+            err[3:9] = 0.0
+        err, J = err[self.rows], J[self.rows]
+        step = J.T @ np.linalg.solve(J @ J.T + p.expert_damping * np.eye(len(err)), err)
+        step *= p.expert_gain
+        norm = float(np.linalg.norm(step))
+        if norm > _MAX_STEP_RAD:
+            step *= _MAX_STEP_RAD / norm
+        self.q_cmd = w.profile.clip_to_limits(self.q_cmd + step)
+        return self.q_cmd.copy()
+
+
+class DartNoise:
+    """DART's disturbance: a per-joint Ornstein-Uhlenbeck process (stationary sigma, time constant tau)."""
+
+    def __init__(self, rng: np.random.Generator, n_joints: int, sigma_rad: float, tau_s: float, dt_s: float):
+        self.rng, self.sigma = rng, float(sigma_rad)
+        self.a = float(np.exp(-dt_s / max(tau_s, 1e-9)))
+        self.x = rng.normal(0.0, self.sigma, n_joints) if self.sigma > 0 else np.zeros(n_joints)
+
+    def sample(self) -> np.ndarray:
+        """The next disturbance (n_joints,) rad, one call per command tick."""
+        if self.sigma > 0:
+            self.x = self.a * self.x + np.sqrt(1.0 - self.a**2) * self.rng.normal(0.0, self.sigma, self.x.shape)
+        return self.x.copy()
