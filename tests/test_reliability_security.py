@@ -253,18 +253,18 @@ def test_xela_client_refuses_an_oversized_message_and_keeps_streaming():
 
 
 def test_fake_and_sim_rigs_get_the_documented_watchdog():
-    """docs/simulation.md, docs/lerobot.md: the fake and simulated hands' PD watchdog is 0.25 s (a real one 15 ms)."""
+    """docs/simulation.md, docs/lerobot.md: the fake and simulated hands' PD watchdog is 1 s (a real one 15 ms)."""
     from tasa_data.recorders.builtin_backends import FAKE_ALLEGRO_WATCHDOG_S
     from tasa_data.recorders.rig import Rig
     from tasa_data.recorders.rig_config import RigConfig
 
-    assert FAKE_ALLEGRO_WATCHDOG_S == 0.25
+    assert FAKE_ALLEGRO_WATCHDOG_S == 1.0
     with Rig(RigConfig().with_backend("fake")) as rig:
-        assert rig.hand.config.watchdog_s == pytest.approx(0.25)
+        assert rig.hand.config.watchdog_s == pytest.approx(1.0)
     if sys.modules.get("mujoco") is not None or _importable("mujoco"):
         from tasa_data.sim.rig import _SIM_WATCHDOG_S
 
-        assert _SIM_WATCHDOG_S == 0.25
+        assert _SIM_WATCHDOG_S == 1.0
 
 
 def _importable(name: str) -> bool:

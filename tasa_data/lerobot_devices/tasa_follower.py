@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 JOINT_SUFFIX = ".pos"
 # The simulated hand streams from a Python thread that a loaded host can pause for tens of ms, which the real
 # hand never does; a wider watchdog keeps simulated runs going there (the real default stays 15 ms).
-SIM_WATCHDOG_S = 0.25
+SIM_WATCHDOG_S = 1.0  # as tasa-record gives its fake and simulated hands
 # ...and can answer the start-up requests late: wait longer for them than the real hand's 1 s.
 SIM_CONNECT_TIMEOUT_S = 5.0
 

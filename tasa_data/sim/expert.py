@@ -6,12 +6,13 @@ closes the loop on the object, not on the fingers: each control tick it reads wh
 point and axes are, and moves the follower target by a damped least-squares step of the grasp's task
 Jacobian toward
 
-- phase 1 (align, `preset.expert_align_s`): the leading point on the fixture's axis, `approach_gap` before
-  the entrance, the object's leading direction along the insertion axis, and for the coin and the clip
-  its face square to the slot or the sheet (a lead is round: its roll is free);
-- phase 2 (insert): the same line, the target depth growing at `preset.expert_speed_m_s` up to the task's
-  depth (lead end 4 mm deep, 60 % of the coin through the slot, 30 % of the clip on the sheet) plus a
-  margin; then hold there.
+- phase 1 (align, `preset.expert_align_s`): the leading point on the fixture's axis, before the entrance,
+  the lead's and the clip's leading direction along the insertion axis, the coin's face square to the slot
+  (a lead is round: its roll is free; a coin is a disc: its turn in its own plane is free);
+- phase 2 (insert): once aligned inside the fixture's clearance, the target depth grows at
+  `preset.expert_speed_m_s` up to the task's depth (lead end 4 mm deep, 60 % of the coin through the slot,
+  30 % of the clip on the sheet) plus a margin; blocked on the rim it backs off and realigns; inside the
+  fixture it only pushes along the axis; then it holds there.
 
 The grip is kept by a separation target on the fingertips (the object's thickness less
 `preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings. The Jacobian maps
@@ -33,13 +34,13 @@ from tasa_data.sim.mujoco.objects import leading_point, object_axes
 from tasa_data.sim.mujoco.world import MujocoWorld
 
 _FD_STEP_RAD = 1e-4
-# Where the task Jacobian is taken, per task (chosen by trial on the training cells): a thin lead creeps and
-# turns in the grip, and is steered best from the measured pinch; the coin and the clip, held flat between
-# the pads, from the commanded one (the measured pinch's Jacobian makes their face alignment oscillate).
+# Where the task Jacobian is taken, per task (chosen by trial on the training cells): the lead and the clip
+# are steered best from the measured pinch (they creep and turn in the grip); the coin, held flat between the
+# pads, from the commanded one (the measured pinch's Jacobian makes its face alignment oscillate).
 _JACOBIAN_AT_MEASURED = {"pencil": True, "coin": False, "clip": True}
 # How much of the object's measured orientation error the expert corrects per tick, against its position
-# error: fully for the lead's axis; slowly for the coin's and the clip's face (held flat between the pads,
-# their face turns with the pads' compliance, and a fast correction makes it oscillate).
+# error: fully for the lead's and the clip's axis; slowly for the coin's face (held flat between the pads, it
+# turns with the pads' compliance, and a fast correction makes it oscillate). The clip's face is not steered.
 _CLIP_ALONG_GAIN = 0.1
 _ORIENTATION_GAIN = {"pencil": 1.0, "coin": 0.2, "clip": 1.0}
 _MAX_STEP_RAD = 0.02  # largest change of the target in one control tick (norm over the joints)

@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
-_SIM_WATCHDOG_S = 0.25
+_SIM_WATCHDOG_S = 1.0
 # Ground truth kept for ground_truth_at(): at least 3 s at the world's nominal rate, with margin for the world
 # loop's catch-up bursts on a loaded host.
 _GT_HISTORY_S = 4.0
@@ -343,8 +343,15 @@ class SimRig:
     def reset_episode(self, seed: int | None = None) -> None:
         """A new operator episode / object trial (seed: the episode's; default the next one)."""
         self.seed = self.seed + 1 if seed is None else int(seed)
+        # The new world is built off the lock (compiling the model and settling the grasp take a while, and the
+        # hand's thread must keep stepping the old one meanwhile), then swapped in.
+        fresh = SimRig.__new__(SimRig)
+        fresh.task, fresh.condition, fresh.preset, fresh.profile = self.task, self.condition, self.preset, self.profile
+        fresh._build_world(self.seed)
         with self._lock, self._plan_lock:
-            self._build_world(self.seed)
+            for name in ("world", "_expert", "_operator", "_plan", "_target", "_owed_s", "_q16", "_qd16", "_t0",
+                         "_raw", "_gt", "_gt_history"):  # fmt: skip
+                setattr(self, name, getattr(fresh, name))
             q16 = self._q16.copy()
         # Outside the world lock: the hand's thread holds its own lock while it steps the world.
         self.allegro.set_q(q16)
