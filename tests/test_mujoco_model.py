@@ -117,3 +117,16 @@ def test_four_finger_world_pinches_every_finger_with_the_thumb() -> None:
         touching = np.flatnonzero(ob.taxels.self_contact)
         assert set(touching) == {a, b} and thumb in touching
         assert ob.taxels.self_normal_n[a] > 0.3
+
+
+@pytest.mark.parametrize("sign", (1.0, -1.0))
+def test_joint_stops_are_hard_at_the_torque_caps(sign: float) -> None:
+    """A joint driven at its torque cap rests at its stop, as the real hand's do (not 0.06 rad past it)."""
+    hand = HandModel(mode="torque")
+    model, data = hand.model, mujoco.MjData(hand.model)
+    data.ctrl[:] = sign * model.actuator_ctrlrange[:, 1]
+    for _ in range(3000):
+        mujoco.mj_step(model, data)
+    q = data.qpos[: model.njnt]
+    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    assert np.max(np.maximum(q - hi, lo - q)) < 0.01

@@ -65,6 +65,10 @@ class MujocoParams:
     armature_kgm2: float = 1.0e-4  # reflected rotor inertia per joint (small DC motor through the gearhead)
     joint_damping_nms_per_rad: float = 0.01  # passive viscous loss of a geared joint (both modes)
     joint_frictionloss_nm: float = 0.0  # dry joint friction; 0 keeps q_cmd - q an exact load measure
+    # The hand's joint stops are hard: MuJoCo's default limit (solref 0.02) let a joint at its torque cap sink
+    # 0.066 rad past its range; this keeps it under 0.01 rad (timeconst >= 2 physics steps of 2.5 ms).
+    joint_limit_solref: tuple[float, float] = (0.005, 1.0)
+    joint_limit_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
     # ----- fingertip contact (silicone pads) -----
     pad_stiffness_n_per_m: float = 1000.0  # one pad: 1 N compresses it 1 mm; tip-tip is two pads in series
     contact_impedance: float = 0.95  # solimp d (constant over depth): share of the push the constraint takes
@@ -182,6 +186,7 @@ def _finger_xml(
             lines.append(
                 f'{pad}  <joint name="{finger}_{j}" type="hinge" axis="{_fmt(chain.joint_axes[j])}" '
                 f'range="{lo:.9g} {hi:.9g}" limited="true" armature="{p.armature_kgm2:.9g}" '
+                f'solreflimit="{_fmt(p.joint_limit_solref)}" solimplimit="{_fmt(p.joint_limit_solimp)}" '
                 f'damping="{p.joint_damping_nms_per_rad:.9g}" frictionloss="{p.joint_frictionloss_nm:.9g}"/>'
             )
         # The link runs from this joint to the next one (the distal link: to where the tip capsule starts).
