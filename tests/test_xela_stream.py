@@ -244,15 +244,22 @@ def test_server_restart_on_the_same_port_reconnects(source):
         frames_after(stream, 3)
         srv.stop()
         wait_for(lambda: not stream.connected and not stream.health()["connected"], what="the disconnect")
+        old_last = stream.latest().counter
         wait_for(lambda: stream.health()["connect_failures"] >= 1, what="failed reconnect attempts")
         srv = FakeXelaServer(source=source, port=port).start()
         wait_for(lambda: stream.health()["reconnects"] >= 1, what="the reconnect")
         frames_after(stream, 3)
         h = stream.health()
         assert stream.connected and h["connected"]
-        # The new server counts from 1 again: one counter reset, and the frames missed while it was down are
-        # not in "dropped" (the counter cannot tell how many there were; the outage shows in age_s).
-        assert h["counter_resets"] == 1 and h["dropped"] == 0
+        # The frames missed while the server was down are never "dropped" (the counter cannot tell how many
+        # there were; the outage shows in age_s), even when the new server's count passed the old one before
+        # the stream got back (a slow, loaded machine).
+        assert h["dropped"] == 0
+        # The new server counts from 1 again: one counter reset, unless its count had already passed the old.
+        if stream.latest().counter < old_last:
+            assert h["counter_resets"] == 1
+        else:
+            assert h["counter_resets"] <= 1
     finally:
         stream.disconnect()
         srv.stop()

@@ -120,6 +120,8 @@ class XelaStream:
         self._first_ns = 0
         self._last_counter: int | None = None
         self._unknown_since_counter = 0  # rejected frames of unknown counter since the last known one
+        # True from a (re)connect until its first counter: a gap across an outage is not frames dropped.
+        self._new_connection = True
         self._capture: list[npt.NDArray[np.float32]] | None = None
         self._error: BaseException | None = None
         self._last_problem = ""
@@ -334,6 +336,7 @@ class XelaStream:
                     with self._lock:
                         self._ws = ws
                         self._connected = True
+                        self._new_connection = True
                         if ever_connected:
                             self._counters.reconnects += 1
                     ever_connected = True
@@ -385,15 +388,18 @@ class XelaStream:
 
     def _note_counter(self, counter: int) -> None:
         # Called with self._lock held. A gap in the server's counter is frames we never saw.
+        # After a reconnect the frames missed during the outage are unknowable from the counter (a restarted
+        # server counts from 1 again, and may have passed the old count before we got back): no "dropped".
         last = self._last_counter
         if last is not None:
             gap = counter - last - 1
             if gap < 0:
                 self._counters.counter_resets += 1  # server restarted or repeated itself
-            else:
+            elif not self._new_connection:
                 self._counters.dropped += max(0, gap - self._unknown_since_counter)
         self._last_counter = counter
         self._unknown_since_counter = 0
+        self._new_connection = False
 
     def _handle(self, message: str | bytes, t_ns: int) -> None:
         cfg = self.config
