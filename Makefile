@@ -8,7 +8,7 @@ export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 export PYTHONDONTWRITEBYTECODE := 1
 
-.PHONY: venv test test-fast lint typecheck format demo bench fuzz crash-trials soak clean
+.PHONY: venv test test-fast lint typecheck format demo paper bench fuzz crash-trials soak clean
 
 venv: $(STAMP)
 
@@ -48,8 +48,14 @@ clean:
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py $(BENCH) $(if $(BENCH_ARGS),-- $(BENCH_ARGS))
 
+# The recording path (tasa-record --rig sim), then the paper's protocol at its "demo" size (<= 15 min, 2 cores).
 demo: $(STAMP)
 	$(PY) -m tasa_data.demo $(DEMO_ARGS)
+
+# The paper's whole evaluation protocol (docs/evaluation.md, "Reproduce the paper"); resumes in PAPER_OUT.
+PAPER_OUT ?= paper-out
+paper: $(STAMP)
+	$(VENV)/bin/tasa-eval reproduce --out=$(PAPER_OUT) $(PAPER_ARGS)
 
 fuzz: $(STAMP)
 	$(PY) reliability/fuzz.py $(FUZZ_ARGS)

@@ -43,6 +43,7 @@ FPS = 10
 CLOCKS = {"process": ("process", 0.002), "process-10ms": ("process", 0.010), "thread": ("thread", 0.002)}
 PASSES = ("sim", "fake", "fake+hog", "fake+busy")
 BUSY = "while True: pass"
+READERS = ("process", "thread")
 
 
 def _cpu_s() -> float:
@@ -92,8 +93,12 @@ def busy_processes(n: int):
             p.wait()
 
 
-def _record_pass(tag: str, total_s: float, episode_s: float, clocks: list[str], compare_s: float = 0.0) -> dict:
-    """Record total_s of back-to-back episodes for one pass; with compare_s, then lerobot-record's pacing."""
+def _record_pass(
+    tag: str, total_s: float, episode_s: float, clocks: list[str], compare_s: float = 0.0, readers: str = "process"
+) -> dict:
+    """Record total_s of back-to-back episodes for one pass; with compare_s, then lerobot-record's pacing.
+
+    readers: RigConfig.reader_isolation, where the leader's and XELA's readers run ("process": each in its own)."""
     from tasa_data.datasets.tasks import get_task
     from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
     from tasa_data.recorders.control import HeadlessControl
@@ -121,7 +126,9 @@ def _record_pass(tag: str, total_s: float, episode_s: float, clocks: list[str], 
         import gc
 
         gc.collect()  # as tasa-record does before the devices connect
-        rig = Rig(RigConfig().with_backend(backend), task=task.name).connect()
+        rig_config = RigConfig().with_backend(backend)
+        rig_config.reader_isolation = readers
+        rig = Rig(rig_config, task=task.name).connect()
         periods = rig_periods_ms(rig.config)
         settings = SessionSettings(
             episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9, keep_degraded=True
@@ -166,6 +173,7 @@ def _record_pass(tag: str, total_s: float, episode_s: float, clocks: list[str], 
         rig.disconnect()
     return {
         "tag": tag,
+        "readers": readers,
         "asked": n_episodes,
         "statuses": statuses,
         "degraded": degraded,
@@ -218,7 +226,7 @@ def _pass_figures(p: dict) -> list[tuple]:
 def _table(passes: list[dict]) -> str:
     """The figures as a Markdown table (for docs/recording.md)."""
     streams = sorted({s for p in passes for d in p["ages"].values() for s in d})
-    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure"]
+    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure", "load"]
     head += [f"{s} age p99 (period)" for s in streams]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in passes:
@@ -229,6 +237,7 @@ def _table(passes: list[dict]) -> str:
                 continue
             row = [p["tag"], clock, str(a.size), f"{_p99(a):.2f} ms", f"{host['p99_ms']:.2f} ms"]
             row += [str(p["missed"][clock]), str(host["missed_periods"]), psi]
+            row.append("{:.1f}-{:.1f}".format(*p["load"]) if p.get("load") else "-")
             for s in streams:
                 ages = p["ages"][clock].get(s)
                 period = p["periods"].get(s)
@@ -244,6 +253,11 @@ def _flags(ap) -> None:
     ap.add_argument("--passes", default=",".join(PASSES), help=f"comma-separated, of {', '.join(PASSES)}")
     ap.add_argument("--clocks", default=",".join(CLOCKS), help=f"comma-separated, of {', '.join(CLOCKS)}")
     ap.add_argument("--compare_s", type=float, default=10.0, help="lerobot-record pacing after the fake pass (0: off)")
+    ap.add_argument(
+        "--readers",
+        default="process",
+        help="comma-separated, of process, thread: where the leader and XELA readers run (each pass once per value)",
+    )
 
 
 def main() -> int:
@@ -253,26 +267,39 @@ def main() -> int:
     pass_s, episode_s = (20.0, 5.0) if args.quick else (args.pass_s, args.episode_s)
     tags = [t.strip() for t in args.passes.split(",") if t.strip()]
     clocks = [c.strip() for c in args.clocks.split(",") if c.strip()]
+    readers = [r.strip() for r in args.readers.split(",") if r.strip()]
     bad = [t for t in tags if t not in PASSES] + [c for c in clocks if c not in CLOCKS]
+    bad += [r for r in readers if r not in READERS]
     if bad:
-        print(f"bench_record: unknown pass or clock {bad}; passes {PASSES}, clocks {tuple(CLOCKS)}", file=sys.stderr)
+        print(
+            f"bench_record: unknown pass, clock or readers {bad}; passes {PASSES}, clocks {tuple(CLOCKS)}, "
+            f"readers {READERS}",
+            file=sys.stderr,
+        )
         return 2
     if "sim" in tags and simrig_class() is None:
         tags.remove("sim")
-    print(f"bench_record: passes {tags}, {pass_s:g} s each, {episode_s:g} s episodes, clocks {clocks}", flush=True)
+    print(
+        f"bench_record: passes {tags}, {pass_s:g} s each, {episode_s:g} s episodes, clocks {clocks}, readers {readers}",
+        flush=True,
+    )
     passes: list[dict] = []
     failed: list[str] = []
     for tag in tags:
-        t0 = time.monotonic()
-        up = os.getloadavg()[0]
-        compare = args.compare_s if tag == "fake" else 0.0
-        try:
-            passes.append(_record_pass(tag, pass_s, episode_s, clocks, compare_s=compare))
-        except Exception as e:  # a rig that does not connect: the other passes still run
-            print(f"[{tag}] pass FAILED: {e}", file=sys.stderr)
-            failed.append(tag)
-            continue
-        print(f"[{tag}] pass done in {time.monotonic() - t0:.0f} s (load {up:.1f} -> {os.getloadavg()[0]:.1f})")
+        for mode in readers:
+            label = tag if len(readers) == 1 else f"{tag}, {mode} readers"
+            t0 = time.monotonic()
+            up = os.getloadavg()[0]
+            compare = args.compare_s if tag == "fake" and mode == readers[0] else 0.0
+            try:
+                p = _record_pass(tag, pass_s, episode_s, clocks, compare_s=compare, readers=mode)
+            except Exception as e:  # a rig that does not connect: the other passes still run
+                print(f"[{label}] pass FAILED: {e}", file=sys.stderr)
+                failed.append(label)
+                continue
+            p["tag"], p["load"] = label, (up, os.getloadavg()[0])
+            passes.append(p)
+            print(f"[{label}] pass done in {time.monotonic() - t0:.0f} s (load {up:.1f} -> {os.getloadavg()[0]:.1f})")
     figures: list[tuple] = []
     for p in passes:
         figures += _pass_figures(p)

@@ -6,7 +6,8 @@ Side by side in one run, alternating, ratios of medians (the machine is shared a
 - tasa-train start-up: process launch to the first training step (imports, dataset load, build); goal <= 5 s
   on a quiet machine;
 - phase 2: seconds per epoch of rt_self (closed-loop predicted self-touch) vs rt_only; goal <= 2x;
-- stock lerobot-train on tasa_selftouch (pairing prev: one frame per item), samples/s;
+- stock lerobot-train on tasa_selftouch (pairing prev: one frame per item, num_workers=0, OMP_NUM_THREADS=1), its
+  own smp/s figure, and tasa-train's ratio to it (skip with --no-lerobot);
 - the projected paper schedules (phase 1: 20,000 epochs over 200 x 400 frames, batch 100; phase 2: batch 300
   sequences of 400 ticks, 6,000 epochs).
 
@@ -104,12 +105,19 @@ def startup_seconds(root: Path, out: Path, device: str) -> dict:
     return {"first_step_s": m["first_step_at"] - t0, "load_s": m["dataset_load_s"], "total_s": total}
 
 
-def import_seconds() -> float:
-    """A fresh interpreter importing what tasa-train selftouch imports before its first step."""
-    code = "import time; t=time.perf_counter(); import tasa_data.policies.training, tasa_data.policies.fused_fcn; "
-    code += "import tasa_data.policies.configuration_tasa_selftouch; print(time.perf_counter()-t)"
+def import_seconds(modules: str) -> tuple[float, bool]:
+    """A fresh interpreter importing `modules` (comma-separated): seconds, and whether lerobot got imported."""
+    code = f"import sys, time; t=time.perf_counter(); import {modules}; "
+    code += "print(time.perf_counter()-t, any(m.split('.')[0] == 'lerobot' for m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    return float(out.strip().splitlines()[-1])
+    secs, lerobot = out.strip().splitlines()[-1].split()
+    return float(secs), lerobot == "True"
+
+
+# What tasa-train selftouch imports before its first step, and what it imported before (the lerobot config and
+# policy modules, which pull in lerobot.policies, torchvision and torch._dynamo).
+FIRST_STEP_IMPORTS = "tasa_data.policies.train_cli, tasa_data.policies.training, tasa_data.policies.fused_fcn"
+OLD_FIRST_STEP_IMPORTS = FIRST_STEP_IMPORTS + ", tasa_data.policies.modeling_tasa_selftouch"
 
 
 def lerobot_train_rate(root: Path, workdir: Path, steps: int, workers: int) -> float:
@@ -165,7 +173,7 @@ def motion_epoch_seconds(policy, batch: int, ticks: int, reps: int, device: str)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        float(loss)
+        float(loss.detach())
         times.append(time.perf_counter() - t0)
     return statistics.median(times[1:])
 
@@ -173,7 +181,9 @@ def motion_epoch_seconds(policy, batch: int, ticks: int, reps: int, device: str)
 def main() -> int:
     def extra(ap) -> None:
         ap.add_argument("--device", default="cpu", help="cpu or cuda (tasa-train and the plain loop)")
-        ap.add_argument("--lerobot", action="store_true", help="also time stock lerobot-train (slow)")
+        ap.add_argument(
+            "--no-lerobot", dest="lerobot", action="store_false", help="skip stock lerobot-train (default: run it)"
+        )
         ap.add_argument("--episodes", type=int, default=0, help="generated episodes (default 12; quick 6)")
         ap.add_argument("--length", type=int, default=0, help="frames per episode (default 200; quick 100)")
         ap.add_argument("--epochs", type=int, default=0, help="epochs per timed run (default 10; quick 3)")
@@ -197,6 +207,10 @@ def main() -> int:
     reps = 2 if args.quick else 3
     epochs = args.epochs or (3 if args.quick else 10)
     figures: list[tuple[str, float | int | str, str, str]] = []
+    try:
+        figures.append(("load average (1 min) at the start", os.getloadavg()[0], "", ""))
+    except OSError:
+        pass
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         root = write_dataset(work / "bench", n_episodes=n_eps, length=length, test_every=0)
@@ -220,7 +234,10 @@ def main() -> int:
                 f"  round {r}: plain loop {p:,.0f} samples/s, tasa-train {t:,.0f} samples/s ({t / p:.2f}x)", flush=True
             )
         starts = [startup_seconds(root, work / f"start{r}", device) for r in range(reps)]
-        imp = statistics.median(import_seconds() for _ in range(reps))
+        imports = [(import_seconds(FIRST_STEP_IMPORTS), import_seconds(OLD_FIRST_STEP_IMPORTS)) for _ in range(reps)]
+        imp = statistics.median(new[0] for new, _ in imports)
+        imp_old = statistics.median(old[0] for _, old in imports)
+        lerobot_first = any(new[1] for new, _ in imports)
 
         with tempfile.TemporaryDirectory() as d:
             st_dir = selftouch_checkpoint(Path(d))
@@ -243,7 +260,10 @@ def main() -> int:
         ("tasa-train / plain loop (median of ratios)", statistics.median(ratios), "x", "goal >= 3x on CPU"),
         ("tasa-train start-up: launch to first step", statistics.median(s["first_step_s"] for s in starts), "s",
          "goal <= 5 s quiet"),
-        ("  of which imports (fresh interpreter)", imp, "s", ""),
+        ("  of which imports (fresh interpreter)", imp, "s", "lerobot imported: " + ("yes" if lerobot_first else "no")),
+        ("  imports with lerobot's policy modules (before)", imp_old, "s", "same run, alternating"),
+        ("tasa-train run of 1 epoch: launch to exit", statistics.median(s["total_s"] for s in starts), "s",
+         "lerobot loads at the first checkpoint"),
         ("  of which dataset load", statistics.median(s["load_s"] for s in starts), "s", ""),
         (f"phase 1 paper schedule ({where}, {device})", PHASE1_SAMPLES / best / 3600, "h", "goal < 1 h on a GPU"),
         (f"phase 2 epoch rt_only ({m_batch} x {m_ticks} ticks)", m_only, "s", ""),

@@ -1,22 +1,23 @@
-"""`make demo`: the whole TaSA pipeline on the simulated rig, from recording to a success table, in one folder.
+"""`make demo`: the whole TaSA pipeline on the simulated rig, from recording to a report, in one folder.
 
     python -m tasa_data.demo [--out demo-out] [--quick] [--from STEP] [--fresh]
 
 Steps (each prints the command a user would type, then its progress):
- 1. record: a few self-touch and pencil episodes with `tasa-record --rig sim` (real drivers over the wire fakes);
- 2. generate: simulated demonstrations with `tasa-sim generate` (same world, no real-time pacing);
- 3. info: `tasa-dataset info` of both datasets;
- 4. train: `tasa-train selftouch` and `tasa-train motion` (RT only and RT+Self) with reduced epochs;
- 5. evaluate: `tasa-eval selftouch`, rollouts of both motion policies on a few pencil conditions, the success
-    table, the PCA figure and a Rerun recording of a held-out self-touch episode.
-Everything lands under --out; the last lines list the files. About 15 minutes on a 2-core machine
-(`--quick`: a smaller, faster run of the same steps).
+ 1. record: a few self-touch and pencil episodes with `tasa-record --rig sim` (real drivers over the wire
+    fakes), into <out>/recorded/: it proves the recording path;
+ 2. generate, 3. info, 4. train, 5. evaluate: the paper's protocol (`tasa-eval reproduce`, docs/evaluation.md
+    "Reproduce the paper") at its "demo" size: self-touch episodes and the FCN, pencil demonstrations on the
+    training cells, RT only / RT+Self / RT+Ext motion policies, 10 closed-loop trials per cell per variant on
+    four pencil cells (train and test), the success table with Wilson intervals and Fisher tests, the
+    self-touch r and figure, the PCA with its scores, a Rerun recording and <out>/report.md.
+Everything lands under --out; the last lines list the files. At most 15 minutes on a quiet 2-core machine
+(`--quick`: the protocol's "quick" size, a minute or two).
 
-Resuming: each part of a step (a dataset recorded, a demonstration batch, a training run, the evaluation) writes
-a completion marker (`<out>/.demo/<part>.json`, atomically) after its outputs, and a later run skips every part
-whose marker and outputs are there, so `make demo` after a failure goes on where it stopped. A failed step
-prints which step failed, why, and the command that resumes. `--from STEP` skips the steps before STEP (they
-must be complete) and does STEP and the later ones again; `--fresh` deletes --out first.
+Resuming: each part of a step (a dataset recorded, a demonstration batch, a training run, one policy's trials,
+a table) writes a completion marker (`<out>/.demo/<part>.json`, atomically) after its outputs, and a later run
+skips every part whose marker and outputs are there, so `make demo` after a failure goes on where it stopped.
+A failed step prints which step failed, why, and the command that resumes. `--from STEP` skips the steps
+before STEP (they must be complete) and does STEP and the later ones again; `--fresh` deletes --out first.
 """
 
 from __future__ import annotations
@@ -30,12 +31,15 @@ import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO, TypedDict
 
 if TYPE_CHECKING:
     from tasa_data.evaluation.demo_steps import DemoArtifacts
+    from tasa_data.evaluation.reproduce.plan import ReproducePlan
+    from tasa_data.evaluation.reproduce.report import RunInfo
+    from tasa_data.evaluation.reproduce.runner import StepRunner
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
@@ -53,47 +57,43 @@ class DemoResults(TypedDict, total=False):
 
 @dataclass
 class DemoPlan:
-    """Sizes of the demo run; `quick()` is the small version used by the tests."""
+    """Sizes of the demo run: the recording, then the reproduction at `protocol` size ("demo"; quick: "quick")."""
 
     out: Path
     rig: str = "sim"
     record_episodes: int = 2
     record_episode_s: float = 6.0
-    self_touch_episodes: int = 60
-    self_touch_steps: int = 400
-    pencil_demos_per_condition: int = 4
-    pencil_steps: int = 150
-    selftouch_epochs: int = 150
-    motion_epochs: int = 150
-    trials: int = 3
+    # The size of the paper's protocol run after the recording (tasa_data.evaluation.reproduce.plan).
+    protocol: str = "demo"
     results: DemoResults = field(default_factory=DemoResults)
     # Set while the steps before --from STEP run: their parts must be complete (nothing is done again).
     check_only: bool = field(default=False, compare=False)
+    # The reproduction's step runner, shared by the steps of one run (once a part has run, later parts run).
+    runner: StepRunner | None = field(default=None, compare=False, repr=False)
+    # When this run began and the load then, for the report.
+    info: RunInfo | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def quick(cls, out: Path) -> DemoPlan:
-        return cls(
-            out,
-            record_episodes=1,
-            record_episode_s=2.0,
-            self_touch_episodes=12,
-            self_touch_steps=100,
-            pencil_demos_per_condition=1,
-            pencil_steps=60,
-            selftouch_epochs=5,
-            motion_epochs=3,
-            trials=1,
-        )
+        return cls(out, record_episodes=1, record_episode_s=2.0, protocol="quick")
 
     def path(self, *parts: str) -> Path:
         return self.out.joinpath(*parts)
 
     def sizes(self) -> dict:
         """What makes two runs the same run (everything but where and what they produced)."""
-        d = asdict(self)
-        for k in ("out", "results", "check_only"):
-            d.pop(k)
-        return d
+        return {
+            "rig": self.rig,
+            "record_episodes": self.record_episodes,
+            "record_episode_s": self.record_episode_s,
+            "protocol": self.protocol,
+        }
+
+    def reproduction(self) -> ReproducePlan:
+        """The paper's protocol at this demo's size, into the same folder."""
+        from tasa_data.evaluation.reproduce.plan import plan_for
+
+        return plan_for(self.protocol, self.out)
 
 
 def _say(message: str) -> None:
@@ -134,45 +134,39 @@ def _run(prog: str, main: Callable[[list[str]], int], args: list[str]) -> None:
 MARKERS = ".demo"
 
 
+def _markers(plan: DemoPlan, sizes: dict | None = None):
+    from tasa_data.evaluation.reproduce.markers import Markers
+
+    m = Markers(plan.path(MARKERS), plan.sizes() if sizes is None else sizes, say=_say)
+    m.check_only = plan.check_only
+    return m
+
+
 def _marker(plan: DemoPlan, part: str) -> Path:
-    return plan.path(MARKERS, part.replace("/", "--") + ".json")
+    return _markers(plan).path(part)
 
 
 def _complete(plan: DemoPlan, part: str, outputs: list[Path]) -> bool:
     """The part finished before in a run of the same sizes, and its outputs are all still there."""
-    try:
-        m = json.loads(_marker(plan, part).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return m.get("sizes") == plan.sizes() and all(p.exists() for p in outputs)
+    return _markers(plan).complete(part, outputs)
 
 
 def _mark(plan: DemoPlan, part: str, outputs: list[Path]) -> None:
     """Write the part's marker atomically (temporary file, fsync, rename), after its outputs."""
-    path = _marker(plan, part)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"part": part, "sizes": plan.sizes(), "outputs": [str(p) for p in outputs], "finished_at": time.time()}
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(json.dumps(doc, indent=1) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    _markers(plan).mark(part, outputs)
 
 
 @contextlib.contextmanager
 def _part(plan: DemoPlan, part: str, outputs: list[Path]) -> Iterator[bool]:
     """`with _part(...) as todo: if todo: ...`: todo is False (and a line says so) when the part is complete;
     otherwise the body runs and the marker is written once it returns."""
-    if _complete(plan, part, outputs):
-        _say(f"  {part}: complete, skipped")
-        yield False
-        return
-    if plan.check_only:
-        raise DemoStepError(f"{part} is not complete: resume without --from to do it first")
-    _marker(plan, part).unlink(missing_ok=True)
-    yield True
-    _mark(plan, part, outputs)
+    from tasa_data.evaluation.reproduce.markers import IncompletePartError
+
+    try:
+        with _markers(plan).part(part, outputs) as todo:
+            yield todo
+    except IncompletePartError as e:
+        raise DemoStepError(str(e)) from None
 
 
 def _episodes(root: Path, generated: bool) -> list:
@@ -193,7 +187,7 @@ def record(plan: DemoPlan) -> None:
         ("self_touch", "self_touch", {}),
         ("pencil", "pencil", PENCIL_RECORD_CONDITION),
     ):
-        root = plan.path("data", name)
+        root = plan.path("recorded", name)
         with _part(plan, f"record/{name}", [root / "meta" / "info.json"]) as todo:
             if not todo:
                 continue
@@ -217,128 +211,75 @@ def record(plan: DemoPlan) -> None:
             _run("tasa-record", record_main, args)
 
 
-def _generate_batches(plan: DemoPlan) -> list[tuple[str, str, int, int, dict]]:
-    """(part, dataset, seed, episodes, condition) of every `tasa-sim generate` call."""
-    from tasa_data.datasets.tasks import get_task
+def _protocol(plan: DemoPlan, phase: str) -> None:
+    """The reproduction's steps of one phase (generate, train or evaluate), resumable as the demo's parts."""
+    from tasa_data.evaluation.reproduce.commands import ReproduceError
+    from tasa_data.evaluation.reproduce.markers import IncompletePartError
+    from tasa_data.evaluation.reproduce.runner import StepRunner
+    from tasa_data.evaluation.reproduce.steps import Step, protocol
 
-    out: list[tuple[str, str, int, int, dict]] = [
-        ("generate/self_touch", "self_touch", 1000, plan.self_touch_episodes, {})
-    ]
-    pencil = get_task("pencil")
-    # Demonstrations on the training cells only (the paper's protocol); test cells are seen at rollout time.
-    for i, cond in enumerate(c for c in pencil.conditions() if pencil.split(c) == "train"):
-        label = "_".join(f"{k}{v}" for k, v in cond.items())
-        out.append((f"generate/pencil/{label}", "pencil", 2000 + 100 * i, plan.pencil_demos_per_condition, cond))
-    return out
+    rplan = plan.reproduction()
+    steps = [s for s in protocol(rplan) if s.phase == phase]
+    if phase == "evaluate":
+        from tasa_data.evaluation.demo_steps import rrd_path, rrd_step
+
+        steps.append(
+            Step("evaluate/rrd", "a held-out self-touch episode as a Rerun recording", rrd_step, [rrd_path(rplan)])
+        )
+    if plan.runner is None:
+        plan.runner = StepRunner(rplan, _markers(plan, rplan.sizes()))
+    plan.runner.markers.check_only = plan.check_only
+    try:
+        plan.runner.run(steps, label=phase)
+    except IncompletePartError as e:
+        raise DemoStepError(str(e)) from None
+    except ReproduceError as e:
+        raise DemoStepError(str(e.__cause__ or e)) from e
 
 
 def generate(plan: DemoPlan) -> None:
-    """More demonstrations from the same simulated world, without real-time pacing."""
-    from tasa_data.sim.cli import main as sim_main
-
-    for part, name, seed, episodes, cond in _generate_batches(plan):
-        root = plan.path("data", name)
-        with _part(plan, part, [root / "meta" / "info.json"]) as todo:
-            if not todo:
-                continue
-            # An episode depends only on its seed: a batch cut short is topped up from its first missing seed.
-            have = {int(r.extra.get("seed", -1)) for r in _episodes(root, generated=True)}
-            first = next((s for s in range(seed, seed + episodes) if s not in have), None)
-            if first is None:
-                continue
-            _run(
-                "tasa-sim",
-                sim_main,
-                [
-                    "generate",
-                    f"--root={root}",
-                    f"--task={name}",
-                    f"--episodes={seed + episodes - first}",
-                    f"--steps={plan.self_touch_steps if name == 'self_touch' else plan.pencil_steps}",
-                    f"--seed={first}",
-                    "--log_level=WARNING",
-                ]
-                + [f"--condition.{k}={v}" for k, v in cond.items()],
-            )
+    """Self-touch episodes and the expert's pencil demonstrations on the training cells (`tasa-sim generate`)."""
+    _protocol(plan, "generate")
 
 
 def show_data(plan: DemoPlan) -> None:
-    """`tasa-dataset info` for both datasets (prints only: it runs every time)."""
+    """`tasa-dataset info` of the recorded and the generated datasets (prints only: it runs every time)."""
     from tasa_data.datasets.cli import main as dataset_main
 
-    for name in ("self_touch", "pencil"):
-        _run("tasa-dataset", dataset_main, ["info", f"--root={plan.path('data', name)}"])
+    for folder in ("recorded", "data"):
+        for name in ("self_touch", "pencil"):
+            root = plan.path(folder, name)
+            if (root / "meta" / "info.json").exists():
+                _run("tasa-dataset", dataset_main, ["info", f"--root={root}"])
 
 
-MOTION_RUNS = (("rt_only", "rt_only", "RT only"), ("rt_self", "rt_self", "RT+Self"))
+MOTION_RUNS = (("rt_only", "RT only"), ("rt_self", "RT+Self"), ("rt_ext", "RT+Ext"))
 
 
 def train(plan: DemoPlan) -> None:
-    """Phase 1 (self-touch FCN), then phase 2 twice: RT only and RT+Self."""
-    from tasa_data.policies.train_cli import main as train_main
+    """Phase 1 (self-touch FCN), then phase 2: RT only, RT+Self and RT+Ext motion policies (`tasa-train`)."""
+    from tasa_data.evaluation.reproduce.train import motion_ckpt, selftouch_ckpt
 
-    runs = plan.path("runs")
-    common = ["--progress=false", "--log_level=WARNING"]
-    selftouch = runs / "selftouch" / "pretrained_model"
-    with _part(plan, "train/selftouch", [selftouch / "model.safetensors"]) as todo:
-        if todo:
-            shutil.rmtree(runs / "selftouch", ignore_errors=True)  # a run cut short is started afresh
-            _run(
-                "tasa-train",
-                train_main,
-                [
-                    "selftouch",
-                    f"--dataset.root={plan.path('data', 'self_touch')}",
-                    f"--output_dir={runs / 'selftouch'}",
-                    f"--epochs={plan.selftouch_epochs}",
-                    *common,
-                ],
-            )
-    for name, variant, _ in MOTION_RUNS:
-        with _part(plan, f"train/{name}", [runs / name / "pretrained_model" / "model.safetensors"]) as todo:
-            if not todo:
-                continue
-            shutil.rmtree(runs / name, ignore_errors=True)
-            args = [
-                "motion",
-                f"--dataset.root={plan.path('data', 'pencil')}",
-                f"--output_dir={runs / name}",
-                f"--variant={variant}",
-                f"--epochs={plan.motion_epochs}",
-                "--dataset.val_split=none",
-                *common,
-            ]
-            if variant != "rt_only":
-                args.append(f"--selftouch.path={selftouch}")
-            _run("tasa-train", train_main, args)
-    plan.results["selftouch_ckpt"] = selftouch
-    plan.results["motion_ckpts"] = {label: runs / name / "pretrained_model" for name, _, label in MOTION_RUNS}
+    _protocol(plan, "train")
+    rplan = plan.reproduction()
+    plan.results["selftouch_ckpt"] = selftouch_ckpt(rplan)
+    plan.results["motion_ckpts"] = {label: motion_ckpt(rplan, "pencil", v) for v, label in MOTION_RUNS}
 
 
 def evaluate(plan: DemoPlan) -> None:
-    """Self-touch figure and metrics, rollouts, the success table, PCA and a Rerun recording."""
-    from tasa_data.evaluation.demo_steps import DemoArtifacts, evaluation_pipeline
+    """Self-touch r and figure, closed-loop trials, the success table, PCA, a Rerun recording, report.md."""
+    from tasa_data.evaluation.demo_steps import collect_artifacts
+    from tasa_data.evaluation.reproduce.report import RunInfo, write_report
+    from tasa_data.evaluation.reproduce.steps import protocol
 
-    results = plan.path("results")
-    index = results / "artifacts.json"
-    with _part(plan, "evaluate", [index]) as todo:
-        if todo:
-            shutil.rmtree(results, ignore_errors=True)
-            arts = evaluation_pipeline(
-                results,
-                plan.path("data", "self_touch"),
-                plan.results["selftouch_ckpt"],
-                plan.results["motion_ckpts"],
-                task_root=plan.path("data", "pencil"),
-                trials=plan.trials,
-                steps=plan.pencil_steps,
-                progress=_say,
-            )
-            arts.save(index)
-    arts = DemoArtifacts.load(index)
+    _protocol(plan, "evaluate")
+    rplan = plan.reproduction()
+    assert plan.runner is not None
+    info = plan.info or RunInfo.start(rplan)
+    write_report(rplan, plan.runner.markers, protocol(rplan), info.finish(plan.runner.ran))
+    arts = collect_artifacts(rplan)
     missing = [name for name, p in arts.files.items() if not p.exists()]
-    if missing:  # removed since: the next run does the evaluation again
-        _marker(plan, "evaluate").unlink(missing_ok=True)
+    if missing:
         raise DemoStepError(f"evaluation files missing: {', '.join(missing)}")
     plan.results["artifacts"] = arts
 
@@ -347,7 +288,7 @@ STEPS: list[Callable[[DemoPlan], None]] = [record, generate, show_data, train, e
 STEP_NAMES = {"record": record, "generate": generate, "info": show_data, "train": train, "evaluate": evaluate}
 # What `--from STEP` removes so that STEP is done again (generated episodes are not: an episode depends only on
 # its seed, so the ones present are what generating again would write).
-_REDO = {"record": ("data",), "train": ("runs",), "evaluate": ("results",)}
+_REDO = {"record": ("recorded",), "train": ("runs",), "evaluate": ("results",)}
 
 
 def step_name(step: Callable[[DemoPlan], None]) -> str:
@@ -370,7 +311,7 @@ def _check_sizes(plan: DemoPlan) -> None:
             before = None
         if before is not None and before != plan.sizes():
             raise DemoStepError(
-                f"{plan.out} holds a demo run of other sizes ({'quick' if before.get('trials') == 1 else 'full'}): "
+                f"{plan.out} holds a demo run of other sizes ({before.get('protocol', 'older')}): "
                 "add --fresh to start over there, or choose another --out"
             )
         return
@@ -382,10 +323,14 @@ def run(plan: DemoPlan, from_step: str | None = None, quick: bool | None = None)
     """Every step in order, with its duration, skipping the parts already complete; returns the plan with the
     results filled in. from_step: skip the steps before it (they must be complete) and do it and the later
     ones again. Raises DemoStepError (after printing which step, why and how to resume) when a step fails."""
-    quick = plan.trials == DemoPlan.quick(plan.out).trials if quick is None else quick
+    quick = plan.protocol == "quick" if quick is None else quick
     if from_step is not None and from_step not in STEP_NAMES:
         raise DemoStepError(f"--from {from_step!r}: the steps are {', '.join(STEP_NAMES)}")
     _check_sizes(plan)
+    from tasa_data.evaluation.reproduce.report import RunInfo
+
+    plan.runner = None  # a fresh run: nothing has run yet
+    plan.info = RunInfo.start(plan.reproduction())
     first = 0 if from_step is None else STEPS.index(STEP_NAMES[from_step])
     t_start = time.monotonic()
 
@@ -424,6 +369,7 @@ def run(plan: DemoPlan, from_step: str | None = None, quick: bool | None = None)
         do(i, step)
     arts = plan.results.get("artifacts")
     _say(f"\ndemo finished in {time.monotonic() - t_start:.0f} s; everything is under {plan.out}:")
+    _say(f"  recorded   {plan.path('recorded', 'self_touch')}  {plan.path('recorded', 'pencil')}")
     _say(f"  datasets   {plan.path('data', 'self_touch')}  {plan.path('data', 'pencil')}")
     _say(f"  training   {plan.path('runs')}")
     if arts is not None:

@@ -13,7 +13,7 @@ PACKAGE = ROOT / "tasa_data"
 DEVICES = ("allegro", "dynamixel", "xela")
 # Device modules on the fake's side of the seam: they may import the fake, the driver modules may not.
 FAKE_SIDE = {"fake", "can_link", "cli"}
-SHARED_DRIVER_PIECES = {"__init__.py", "errors.py", "listeners.py", "_lazy.py"}
+SHARED_DRIVER_PIECES = {"__init__.py", "errors.py", "listeners.py", "_lazy.py", "board.py", "reader_process.py"}
 
 
 def _module_name(path: Path) -> str:

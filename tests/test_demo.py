@@ -21,7 +21,9 @@ def test_quick_demo_writes_every_artifact(tmp_path, host_floor):
         "success table",
         "success table figure",
         "PCA figure",
+        "PCA scores",
         "Rerun recording",
+        "report",
         "all numbers",
     ):
         assert arts.files[name].exists(), name
@@ -29,5 +31,10 @@ def test_quick_demo_writes_every_artifact(tmp_path, host_floor):
     for name in ("self_touch", "pencil"):
         ds = LeRobotDataset(f"local/{name}", root=plan.path("data", name))
         assert ds.num_episodes >= 2
-    assert (plan.path("runs", "rt_self", "pretrained_model") / "model.safetensors").exists()
+        recorded = LeRobotDataset(f"local/{name}", root=plan.path("recorded", name))
+        assert recorded.num_episodes >= 1
+    for variant in ("rt_only", "rt_self", "rt_ext"):
+        assert (plan.path("runs", "pencil", variant, "pretrained_model") / "model.safetensors").exists()
     assert (plan.path("runs", "selftouch", "pretrained_model") / "config.json").exists()
+    report = plan.path("report.md").read_text(encoding="utf-8")
+    assert "Fisher exact" in report and "Case B (RT + Self)" in report and "r summed trace" in report

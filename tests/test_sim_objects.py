@@ -66,20 +66,11 @@ def test_failed_demonstrations_are_labelled_failures(tmp_path):
     assert rec.outcome == "failure" and rec.split == "train"
 
 
-_EXPERT_SHORT = "the expert is below the bar here (docs/simulation.md: coin 24/60, clip 1/40 at 10 trials per cell)"
-
-
 @pytest.mark.e2e
-@pytest.mark.parametrize(
-    "task",
-    [
-        "pencil",
-        pytest.param("coin", marks=pytest.mark.xfail(reason=_EXPERT_SHORT, strict=False)),
-        pytest.param("clip", marks=pytest.mark.xfail(reason=_EXPERT_SHORT, strict=False)),
-    ],
-)
+@pytest.mark.parametrize("task", ["pencil", "coin", "clip"])
 def test_expert_succeeds_on_the_training_cells(task):
-    """One DART demonstration per training cell (the full >= 10 trials per cell figure is in docs/simulation.md)."""
+    """One DART demonstration per training cell succeeds on at least 80 % of them (the >= 9/10 per cell figure, 10
+    trials per cell, is in docs/simulation.md)."""
     cells = _train_cells(task)
     eps = generate_batch(task, list(range(500, 500 + len(cells))), cells, steps=80)
     wins = [bool(e.success) for e in eps]

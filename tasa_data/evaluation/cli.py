@@ -1,8 +1,9 @@
-"""`tasa-eval`: the paper's analyses from datasets and checkpoints (selftouch, pca, table).
+"""`tasa-eval`: the paper's analyses from datasets and checkpoints (selftouch, pca, table), and all of them.
 
 tasa-eval selftouch --policy.path=ckpt/selftouch --root=data/self_touch --out=eval/selftouch
 tasa-eval pca --root=data/pencil_eval --policy.path=ckpt/selftouch --out=eval/pca
 tasa-eval table --root=data/pencil_eval --policies='["RT only", "RT+Self"]' --out=eval/table
+tasa-eval reproduce --out=paper-out [--size=full|demo|quick]   # the paper's whole protocol, resumable
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tasa_data.cli import CliError, Subcommand, run_subcommands
+from tasa_data.evaluation.reproduce.cli import ReproduceConfig, reproduce_main
 
 log = logging.getLogger(__name__)
 
@@ -132,26 +134,13 @@ def _pca(cfg: PcaConfig) -> int:
 
 def write_tables(roots: list[str], policies: list[str], out: str | Path) -> dict:
     """Tally the outcomes of evaluation datasets into a success table: Markdown, PNG, JSON; returns the summary."""
-    from tasa_data.datasets.sidecar import read_episodes
-    from tasa_data.datasets.tasks import get_task
-    from tasa_data.evaluation.tables import table_from_records
+    from tasa_data.evaluation.reproduce.success import TableError, write_table
 
-    records = []
-    for root in roots:
-        if not (Path(root) / "meta" / "info.json").exists():
-            raise CliError(f"{root} is not a dataset (no meta/info.json)")
-        records.extend(read_episodes(root))
-    tasks = sorted({r.task for r in records})
-    if len(tasks) != 1:
-        raise CliError(f"the datasets hold tasks {tasks or 'none'}: tabulate one task at a time")
-    table = table_from_records(get_task(tasks[0]), records, order=policies or None)
+    try:
+        md, summary = write_table(roots, policies, out)
+    except TableError as e:
+        raise CliError(str(e)) from None
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    md = table.to_markdown()
-    (out / "success_table.md").write_text(md, encoding="utf-8")
-    table.to_png(out / "success_table.png")
-    summary = table.summary()
-    (out / "success_table.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(md)
     print(f"wrote {out / 'success_table.md'}, {out / 'success_table.png'} and {out / 'success_table.json'}")
     return summary
@@ -171,10 +160,33 @@ COMMANDS: dict[str, Subcommand] = {
     "selftouch": (SelftouchEvalConfig, _selftouch, "self-touch prediction: r on contact segments, error, figure"),
     "pca": (PcaConfig, _pca, "PCA of initial-step features, case A (RT) vs case B (RT + Self)"),
     "table": (TableConfig, _table, "success tables per condition, Wilson intervals, Fisher test"),
+    "reproduce": (
+        ReproduceConfig,
+        reproduce_main,
+        "the paper's whole protocol: data, training, trials, tables, PCA, report.md (resumable)",
+    ),
 }
 
 
+def bare_flags(argv: list[str], config_class: type) -> list[str]:
+    """`--quick` for `--quick=true`: a boolean option given without a value (draccus wants one) is switched on."""
+    import dataclasses
+
+    flags = {f"--{f.name}" for f in dataclasses.fields(config_class) if f.type in (bool, "bool")}
+    out = []
+    for i, arg in enumerate(argv):
+        following = argv[i + 1] if i + 1 < len(argv) else "--"
+        bare = arg in flags and (following.startswith("--") or following == "")
+        out.append(f"{arg}=true" if bare else arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "reproduce":
+        argv = [argv[0], *bare_flags(argv[1:], ReproduceConfig)]
     return run_subcommands(COMMANDS, "tasa-eval", argv)
 
 

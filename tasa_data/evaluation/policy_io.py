@@ -3,7 +3,7 @@
 - `load_selftouch_predictor(path)`: (state (T, n), action (T, n)) -> s_hat (T, n_tactile) in a.u., the
   command paired with q_t as the checkpoint's `pairing` says (`prev`: action[t], `same`: action[t+1]);
 - `load_motion_controller(path)`: a closed-loop controller `(q, tactile) -> q_cmd` with `reset()`, run
-  through the checkpoint's own lerobot pre/post-processors.
+  through the checkpoint's own lerobot pre/post-processors; `step_batch` drives B trials in one call.
 
 torch and lerobot are imported here lazily, never at `import tasa_data`.
 """
@@ -94,8 +94,19 @@ def load_selftouch_predictor(path: str | Path) -> Callable[[np.ndarray, np.ndarr
     return selftouch_predictor_from_policy(load_pretrained(path, expect=("tasa_selftouch",)))
 
 
+# Rows of every policy call of a batched rollout (`MotionController.step_batch`): fewer real trials are
+# padded up to this many. On a CPU (MKL) a GEMM's row results depend on the batch only below 4 rows, so
+# from 4 rows on a trial's commands are the same bits whatever its batch and its neighbours.
+MIN_BATCH_ROWS = 4
+
+
 class MotionController:
-    """A trained tasa_motion policy driven one tick at a time: `(q, tactile) -> q_cmd` (rad), `reset()`."""
+    """A trained tasa_motion policy driven one tick at a time: `(q, tactile) -> q_cmd` (rad), `reset()`.
+
+    `step_batch(q (B, n), tactile (B, n_tactile)) -> q_cmd (B, n)` drives B trials at once: the policy keeps
+    one recurrent state (and predicted self-touch) per row from the first call after `reset()`, so every
+    call until the next reset must bring the same B trials in the same order.
+    """
 
     def __init__(self, policy: Any, preprocessor: Any = None, postprocessor: Any = None) -> None:
         self.policy = policy
@@ -111,11 +122,24 @@ class MotionController:
                 proc.reset()
 
     def __call__(self, q: np.ndarray, tactile: np.ndarray) -> np.ndarray:
+        return self._act(np.asarray(q)[None], np.asarray(tactile)[None]).reshape(-1)
+
+    def step_batch(self, q: np.ndarray, tactile: np.ndarray) -> np.ndarray:
+        """(B, n) commands (rad) for B trials; rows under MIN_BATCH_ROWS are padded with copies of the last."""
+        q, tactile = np.asarray(q), np.asarray(tactile)
+        B = q.shape[0]
+        if B < MIN_BATCH_ROWS:
+            pad = MIN_BATCH_ROWS - B
+            q = np.concatenate([q, np.repeat(q[-1:], pad, axis=0)])
+            tactile = np.concatenate([tactile, np.repeat(tactile[-1:], pad, axis=0)])
+        return self._act(q, tactile)[:B]
+
+    def _act(self, q: np.ndarray, tactile: np.ndarray) -> np.ndarray:
         import torch
 
         p = self.policy
-        q_t = torch.as_tensor(np.asarray(q, dtype=np.float32), device=self.device)[None]
-        t_t = torch.as_tensor(np.asarray(tactile, dtype=np.float32), device=self.device)[None]
+        q_t = torch.as_tensor(np.asarray(q, dtype=np.float32), device=self.device)
+        t_t = torch.as_tensor(np.asarray(tactile, dtype=np.float32), device=self.device)
         with torch.no_grad():
             if self.pre is None and hasattr(p, "state_scaler"):
                 # The TaSA policies carry their training statistics: normalise and unnormalise with them.
@@ -131,7 +155,8 @@ class MotionController:
                 action = p.select_action(batch)
                 if self.post is not None:
                     action = self.post(action)
-        return np.asarray(action.detach().cpu().numpy(), dtype=np.float64).reshape(-1)
+        out = np.asarray(action.detach().cpu().numpy(), dtype=np.float64)
+        return out.reshape(q_t.shape[0], -1)
 
 
 def load_motion_controller(path: str | Path) -> MotionController:

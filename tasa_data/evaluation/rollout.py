@@ -1,9 +1,11 @@
 """Policy rollouts: every condition of a task, n trials each, each trial saved as a labelled evaluation episode.
 
 Two trial runners share one loop (`run_rollouts`):
-- `SimTrialRunner`: the simulated world (tasa_data.sim.policy_rollout.rollout); the outcome is the simulator's
+- `SimTrialRunner`: the simulated world (tasa_data.sim.policy_rollout); the outcome is the simulator's
   geometric success predicate; seeds depend only on (condition, trial), so two policies meet the same
-  trials;
+  trials. With a batched controller (`step_batch`, as `MotionController`) `batch_size` trials run side by
+  side in one `World(B, ...)`, one policy call per tick for all of them, and `workers` processes can share
+  the batches; a trial's record is the same whatever its batch (tests/test_eval_rollout.py);
 - `RigTrialRunner`: a connected `Rig` (real devices) driven at the dataset rate; after each trial the hand
   is brought back to its home pose slowly (the safe stop) and the person's verdict is asked.
 
@@ -14,9 +16,12 @@ Each trial becomes an episode of an evaluation dataset with outcome success/fail
 from __future__ import annotations
 
 import logging
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -37,6 +42,16 @@ class RolloutError(RuntimeError):
 class Controller(Protocol):
     def reset(self) -> None: ...
     def __call__(self, q: np.ndarray, tactile: np.ndarray) -> np.ndarray: ...
+
+
+class BatchController(Controller, Protocol):
+    """A controller that also drives B trials at once: row b of every call after `reset()` is trial b."""
+
+    def step_batch(self, q: np.ndarray, tactile: np.ndarray) -> np.ndarray: ...
+
+
+# Trials per World in a simulated run (one cell of the paper's protocol); 1 runs them one at a time.
+DEFAULT_BATCH_SIZE = 10
 
 
 @dataclass
@@ -81,18 +96,39 @@ class SimTrialRunner:
         self.steps = int(steps or self.task.episode_steps)
         self.fps = float(fps)
 
-    def run_trial(self, controller: Controller, condition: dict, trial: int, seed: int) -> TrialResult:
-        from tasa_data.sim.policy_rollout import rollout
+    def __reduce__(self) -> tuple[Any, ...]:
+        # For worker processes: the task spec holds functions, so a runner travels as its arguments.
+        return (type(self), (self.task.name, self.profile, self.preset, self.steps, self.fps))
+
+    def _world(self, conditions: list[dict], seeds: list[int]) -> Any:
         from tasa_data.sim.world import World
 
         try:
-            world = World(1, self.profile, self.preset, seeds=[seed], task=self.task.name, conditions=[condition])
+            return World(len(seeds), self.profile, self.preset, seeds=seeds, task=self.task.name, conditions=conditions)
         except ImportError as e:
             raise RolloutError(f"the simulator cannot run task {self.task.name!r} ({e})") from None
+
+    @staticmethod
+    def _result(rollout: Any, seed: int) -> TrialResult:
+        gt = {k: np.asarray(v) for k, v in rollout.ground_truth.items() if k != "baseline"}
+        return TrialResult(dict(rollout.frames), rollout.success, gt, seed)
+
+    def run_trial(self, controller: Controller, condition: dict, trial: int, seed: int) -> TrialResult:
+        from tasa_data.sim.policy_rollout import rollout
+
+        world = self._world([condition], [seed])
         controller.reset()
-        result = rollout(world, controller, self.steps, fps=self.fps, reset=True)
-        gt = {k: np.asarray(v) for k, v in result.ground_truth.items() if k != "baseline"}
-        return TrialResult(dict(result.frames), result.success, gt, seed)
+        # A fresh world is already at its start (gripped and settled): no second settle.
+        return self._result(rollout(world, controller, self.steps, fps=self.fps, reset=False), seed)
+
+    def run_trials(self, controller: BatchController, trials: Sequence[tuple[dict, int, int]]) -> list[TrialResult]:
+        """(condition, trial, seed) trials side by side in one world, the controller batched over them."""
+        from tasa_data.sim.policy_rollout import rollout_batch
+
+        world = self._world([c for c, _, _ in trials], [s for _, _, s in trials])
+        controller.reset()
+        outs = rollout_batch(world, controller.step_batch, self.steps, fps=self.fps, reset=False)
+        return [self._result(out, s) for out, (_, _, s) in zip(outs, trials)]
 
 
 def ask_verdict(prompt: Callable[[str], str] = input) -> bool | None:
@@ -211,6 +247,88 @@ class RolloutSummary:
     trials: int
 
 
+def trial_batches(n: int, batch_size: int) -> list[tuple[int, int]]:
+    """(start, stop) of consecutive batches of at most batch_size over n trials, their sizes as even as can be."""
+    if n <= 0:
+        return []
+    k = -(-n // max(1, int(batch_size)))
+    return list(pairwise(i * n // k for i in range(k + 1)))
+
+
+TrialJob = tuple[dict, int, int]  # (condition, trial, seed)
+
+
+@contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """torch's intra-op threads set to n inside the block, then restored (None, or torch not imported: as is).
+
+    A policy tick is a few small GEMMs: on a busy machine a second thread only waits for a core (with torch's
+    default two threads, trials ran 3x slower on a loaded 2-core machine, docs/evaluation.md). One thread
+    also fixes the batched GEMMs' rounding: with two, a batch's last bits came out differently.
+    """
+    torch = sys.modules.get("torch")
+    if n is None or torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+# A worker process's runner and controller (its own copy, loaded once by _init_worker).
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(runner: Any, controller_factory: Callable[[], Any]) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker (see torch_threads)
+    _WORKER["runner"], _WORKER["controller"] = runner, controller_factory()
+
+
+def _run_batch_in_worker(jobs: list[TrialJob]) -> list[TrialResult]:
+    return _WORKER["runner"].run_trials(_WORKER["controller"], jobs)
+
+
+def _trial_results(
+    runner: TrialRunner,
+    controller: Controller,
+    jobs: list[TrialJob],
+    batch_size: int,
+    workers: int,
+    controller_factory: Callable[[], Any] | None,
+) -> Generator[TrialResult]:
+    """The trials' results in job order: one at a time, in batches, or in batches over worker processes."""
+    run_trials = getattr(runner, "run_trials", None)
+    if run_trials is None or not callable(getattr(controller, "step_batch", None)) or batch_size <= 1:
+        for cond, trial, s in jobs:  # a rig, or a controller that drives one trial at a time
+            yield runner.run_trial(controller, cond, trial, s)
+        return
+    chunks = [jobs[a:b] for a, b in trial_batches(len(jobs), batch_size)]
+    if workers <= 1 or len(chunks) <= 1 or controller_factory is None:
+        for chunk in chunks:
+            yield from run_trials(controller, chunk)
+        return
+    import concurrent.futures
+    import multiprocessing
+
+    pool = concurrent.futures.ProcessPoolExecutor(
+        min(workers, len(chunks)),
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(runner, controller_factory),
+    )
+    try:
+        futures = [pool.submit(_run_batch_in_worker, chunk) for chunk in chunks]
+        for future in futures:
+            yield from future.result()
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
 def run_rollouts(
     runner: TrialRunner,
     controller: Controller,
@@ -225,44 +343,59 @@ def run_rollouts(
     profile: HandProfile = DEFAULT_PROFILE,
     fps: int = 10,
     progress: Callable[[str], None] | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    workers: int = 1,
+    controller_factory: Callable[[], Any] | None = None,
+    threads: int | None = 1,
 ) -> RolloutSummary:
-    """Run `trials` trials per condition and save each as an evaluation episode; returns the tally."""
+    """Run `trials` trials per condition and save each as an evaluation episode; returns the tally.
+
+    With a runner that has `run_trials` (the simulator) and a controller with `step_batch`, the trials run
+    `batch_size` at a time in one world (consecutive trials, across cells); with `workers` > 1 and a
+    `controller_factory` (a picklable callable giving each worker process its own controller) the batches
+    are shared by that many processes. Episodes are written in (condition, trial) order whatever the
+    batching, and each trial's record is the same (it depends only on its seed). The trials run with
+    `threads` torch threads (`torch_threads`; workers always one; None leaves torch's setting).
+    """
     from tasa_data.datasets.sidecar import EpisodeRecord
     from tasa_data.datasets.writer import DatasetWriter
 
     spec = get_task(task)
     conds = parse_conditions(task, conditions)
     all_conds = list(spec.conditions())
+    jobs = [(cond, trial, trial_seed(seed, all_conds.index(cond), trial)) for cond in conds for trial in range(trials)]
     written: list[int] = []
-    wins = 0
-    with DatasetWriter(out_root, task, fps=fps, profile=profile, rig=runner.rig_kind) as writer:
-        for cond in conds:
-            ci = all_conds.index(cond)
-            k = 0
-            for trial in range(trials):
-                s = trial_seed(seed, ci, trial)
-                result = runner.run_trial(controller, cond, trial, s)
-                frames: dict[str, Any] = {**result.frames, "task": spec.task_string(cond)}
-                outcome = "success" if result.success else "failure"
-                record = EpisodeRecord(
-                    episode_index=writer.num_episodes,
-                    task=task,
-                    condition=cond,
-                    outcome=outcome,
-                    extra={
-                        "policy": policy_name,
-                        "policy_path": policy_path,
-                        "variant": variant,
-                        "trial": trial,
-                        "seed": s,
-                        "evaluation": True,
-                    },
-                )
-                written.append(writer.write_episode(frames, record, ground_truth=result.ground_truth or None))
-                k += bool(result.success)
-            wins += k
-            msg = f"{policy_name}: {spec.condition_label(cond)} {k}/{trials}"
-            log.info(msg)
-            if progress is not None:
-                progress(msg)
+    wins = k = 0
+    results = _trial_results(runner, controller, jobs, batch_size, workers, controller_factory)
+    with (
+        torch_threads(threads),
+        DatasetWriter(out_root, task, fps=fps, profile=profile, rig=runner.rig_kind) as writer,
+        closing(results),
+    ):
+        for (cond, trial, s), result in zip(jobs, results, strict=True):
+            frames: dict[str, Any] = {**result.frames, "task": spec.task_string(cond)}
+            outcome = "success" if result.success else "failure"
+            record = EpisodeRecord(
+                episode_index=writer.num_episodes,
+                task=task,
+                condition=cond,
+                outcome=outcome,
+                extra={
+                    "policy": policy_name,
+                    "policy_path": policy_path,
+                    "variant": variant,
+                    "trial": trial,
+                    "seed": s,
+                    "evaluation": True,
+                },
+            )
+            written.append(writer.write_episode(frames, record, ground_truth=result.ground_truth or None))
+            k += bool(result.success)
+            if trial == trials - 1:
+                wins += k
+                msg = f"{policy_name}: {spec.condition_label(cond)} {k}/{trials}"
+                log.info(msg)
+                if progress is not None:
+                    progress(msg)
+                k = 0
     return RolloutSummary(Path(out_root), policy_name, written, wins, trials * len(conds))

@@ -5,14 +5,19 @@
         --conditions='[{"diameter": 0.7, "angle": -20}]'
 
 On the simulated rig the outcome is the simulator's success predicate; on the real rig the hand returns
-to its home pose after each trial and the person at the rig is asked for the verdict.
+to its home pose after each trial and the person at the rig is asked for the verdict. In the simulator
+--batch_size trials run side by side in one world with one batched policy call per tick (1: one at a
+time), and --workers processes can share the batches; the records do not depend on either (beyond float32
+rounding between one at a time and batched, docs/evaluation.md).
 """
 
 from __future__ import annotations
 
+import ast
 import json
 import logging
 from dataclasses import dataclass, field
+from functools import partial
 
 from tasa_data.cli import CliError, run_main
 from tasa_data.recorders.rig_config import RigConfig
@@ -46,6 +51,10 @@ class RolloutConfig:
     # Ticks per trial; 0: the task's episode length.
     steps: int = 0
     seed: int = 0
+    # --rig=sim: trials simulated side by side in one world, one batched policy call per tick (1: one at a time).
+    batch_size: int = 10
+    # --rig=sim: processes sharing the batches, each with its own copy of the policy (1: this process only).
+    workers: int = 1
     sim_preset: str = "default"
     log_level: str = "INFO"
 
@@ -56,7 +65,11 @@ def _conditions(raw: str) -> list[dict] | None:
     try:
         value = json.loads(raw)
     except json.JSONDecodeError as e:
-        raise CliError(f'--conditions is not valid JSON ({e}); e.g. \'[{{"diameter": 0.7, "angle": -20}}]\'') from None
+        try:  # the config parser reads the JSON as YAML and hands over its Python repr (single quotes)
+            value = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            msg = f'--conditions is not valid JSON ({e}); e.g. \'[{{"diameter": 0.7, "angle": -20}}]\''
+            raise CliError(msg) from None
     if isinstance(value, dict):
         value = [value]
     if not isinstance(value, list) or not all(isinstance(c, dict) for c in value):
@@ -80,6 +93,8 @@ def _main(cfg: RolloutConfig) -> int:
         raise CliError("--policy.path is required: a trained tasa_motion checkpoint")
     if cfg.trials <= 0:
         raise CliError(f"--trials must be positive, got {cfg.trials}")
+    if cfg.batch_size <= 0 or cfg.workers <= 0:
+        raise CliError(f"--batch_size and --workers must be positive, got {cfg.batch_size} and {cfg.workers}")
     try:
         conditions = parse_conditions(cfg.task, _conditions(cfg.conditions))
         controller = load_motion_controller(cfg.policy.path)
@@ -94,7 +109,7 @@ def _main(cfg: RolloutConfig) -> int:
 
     try:
 
-        def roll(runner):
+        def roll(runner, batch_size=1, workers=1):
             return run_rollouts(
                 runner,
                 controller,
@@ -108,10 +123,14 @@ def _main(cfg: RolloutConfig) -> int:
                 controller.variant,
                 profile,
                 progress=progress,
+                batch_size=batch_size,
+                workers=workers,
+                controller_factory=partial(load_motion_controller, cfg.policy.path),
             )
 
         if cfg.rig == "sim":
-            summary = roll(SimTrialRunner(cfg.task, profile, cfg.sim_preset, steps))
+            runner = SimTrialRunner(cfg.task, profile, cfg.sim_preset, steps)
+            summary = roll(runner, cfg.batch_size, cfg.workers)
         elif cfg.rig == "real":
             summary = _run_real(cfg, profile, steps, conditions, roll, RigTrialRunner)
         else:

@@ -11,15 +11,54 @@ the same model (tests check it).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from tasa_data.policies.modeling_tasa_selftouch import SelftouchFCN
+if TYPE_CHECKING:
+    from tasa_data.policies.modeling_tasa_selftouch import SelftouchFCN  # noqa: F401
 
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+class _FCNLike(Protocol):
+    def linears(self) -> list[nn.Linear]: ...
+    def dropout_after(self) -> list[bool]: ...
+
+
+class TableIFCN(nn.Module):
+    """The layers of `SelftouchFCN` (same module tree, same state_dict keys, same initialisation order) built
+    without importing lerobot, so `tasa-train selftouch` reaches its first step before lerobot is loaded.
+
+    Built after the same `torch.manual_seed` it draws the same initial weights as `TasaSelftouchPolicy` (tested);
+    the trained weights go into the policy's FCN with `FusedFCNTrainer.write_to`, which checks the layer shapes.
+    """
+
+    def __init__(
+        self, input_dim: int, output_dim: int, encoder_dims: Sequence[int], decoder_dims: Sequence[int], dropout: float
+    ) -> None:
+        super().__init__()
+        widths = [input_dim, *encoder_dims, *decoder_dims, output_dim]
+        layers: list[nn.Module] = []
+        for k in range(len(widths) - 1):
+            layers += [nn.Linear(widths[k], widths[k + 1]), nn.GELU()]
+            if k < len(encoder_dims):
+                layers.append(nn.Dropout(dropout))
+        self.net = nn.Sequential(*layers)
+
+    def linears(self) -> list[nn.Linear]:
+        return [m for m in self.net if isinstance(m, nn.Linear)]
+
+    def dropout_after(self) -> list[bool]:
+        mods = list(self.net)
+        linear_at = [i for i, m in enumerate(mods) if isinstance(m, nn.Linear)]
+        return [i + 2 < len(mods) and isinstance(mods[i + 2], nn.Dropout) for i in linear_at]
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
 
 
 class FusedFCNTrainer:
@@ -27,7 +66,7 @@ class FusedFCNTrainer:
 
     def __init__(
         self,
-        fcn: SelftouchFCN,
+        fcn: _FCNLike,
         column_weights: Tensor,
         dropout: float,
         lr: float = 1e-3,
@@ -70,13 +109,23 @@ class FusedFCNTrainer:
             out.append((w, b))
         return out
 
-    def load_from(self, fcn: SelftouchFCN) -> None:
+    def _check_layers(self, fcn: _FCNLike) -> None:
+        shapes = [(lin.out_features, lin.in_features) for lin in fcn.linears()]
+        if shapes != self.shapes or fcn.dropout_after() != self.dropout_flags:
+            raise ValueError(
+                f"FCN layers {shapes} (dropout after {fcn.dropout_after()}) differ from the trainer's {self.shapes} "
+                f"({self.dropout_flags})"
+            )
+
+    def load_from(self, fcn: _FCNLike) -> None:
+        self._check_layers(fcn)
         with torch.no_grad():
             for (w, b), lin in zip(self._views(self.flat), fcn.linears()):
                 w.copy_(lin.weight)
                 b.copy_(lin.bias)
 
-    def write_to(self, fcn: SelftouchFCN) -> None:
+    def write_to(self, fcn: _FCNLike) -> None:
+        self._check_layers(fcn)
         with torch.no_grad():
             for (w, b), lin in zip(self._views(self.flat), fcn.linears()):
                 lin.weight.copy_(w)
@@ -139,7 +188,9 @@ class FusedFCNTrainer:
 
     def _steps(self, xb: Tensor, yb: Tensor, rand: list[Tensor], losses: Tensor) -> None:
         """Steps over (steps, batch, ...) inputs and dropout draws, in place; each step's loss into `losses`."""
-        masks = [(r >= self.dropout).to(xb.dtype).mul_(self.keep_scale) for r in rand]
+        # One pass per mask: keep_scale where the draw survives, 0 where it drops (the same values as
+        # (r >= p) * keep_scale).
+        masks = [torch.where(r >= self.dropout, self.keep_scale, 0.0) for r in rand]
         colw2 = self.colw * (2.0 / xb.shape[1])
         out = [self._one_step(xb[s], yb[s], [m[s] for m in masks], colw2) for s in range(xb.shape[0])]
         torch.stack(out, out=losses)
@@ -170,7 +221,10 @@ class FusedFCNTrainer:
         ]
         losses = torch.empty(n_steps, device=self.device)
         fn = self._compiled if self._compiled is not None else self._steps
-        fn(X[idx], Y[idx], rand, losses)
+        rows = idx.reshape(-1)  # index_select of flat rows: about 3x faster than advanced indexing with (steps, batch)
+        xb = torch.index_select(X, 0, rows).view(n_steps, batch, X.shape[1])
+        yb = torch.index_select(Y, 0, rows).view(n_steps, batch, Y.shape[1])
+        fn(xb, yb, rand, losses)
         return losses
 
     def state_tensors(self) -> list[Tensor]:

@@ -250,8 +250,9 @@ class TasaMotionPolicy(PreTrainedPolicy):
         Everything known in advance is computed for the whole sequence at once: the LSTM's input gates from
         q and T, the FCN's command half, the scaler chains (folded into the weights). What stays sequential
         is what depends on h: per tick one decoder layer, the FCN (its first layer folded with the decoder's
-        q_hat rows) and one `torch.lstm_cell`; the decoder then runs once over all ticks. Equals the
-        step-by-step loop (tested); the FCN stays frozen (its weights are constants here).
+        q_hat rows) and one `torch.lstm_cell`; the decoder's second layer then runs once over all ticks on the
+        first layer's activations kept from the loop (not recomputed). Equals the step-by-step loop (tested);
+        the FCN stays frozen (its weights are constants here).
         """
         st = self.selftouch
         assert st is not None
@@ -280,18 +281,20 @@ class TasaMotionPolicy(PreTrainedPolicy):
         x_ticks, c_ticks = x_pre.unbind(1), c_pre.unbind(1)
         h = q.new_zeros(B, H)
         c = q.new_zeros(B, H)
-        hs = []
+        hidden = []  # relu(decoder layer 1) of h_0 .. h_{L-1}: the loop needs them, the output reuses them
         for t in range(L):
             if t == 0:  # the first tick's self-touch from the measured joints
                 z = torch.addmm(command[:, 0] @ w1c.t() + b1, q[:, 0], w1q.t())
             else:
-                z = torch.addmm(c_ticks[t], torch.relu(torch.addmm(bd1, h, wd1.t())), m_fold.t())
+                hidden.append(torch.relu(torch.addmm(bd1, h, wd1.t())))
+                z = torch.addmm(c_ticks[t], hidden[-1], m_fold.t())
             g = nn.functional.gelu(z)
             for w, b in rest:
                 g = nn.functional.gelu(torch.addmm(b, g, w.t()))
             h, c = torch.lstm_cell(g, (h, c), w_s_g, cell.weight_hh, x_ticks[t], None)
-            hs.append(h)
-        return self.decoder(torch.stack(hs, dim=1))
+        hidden.append(torch.relu(torch.addmm(bd1, h, wd1.t())))
+        D = wd1.shape[0]
+        return torch.addmm(bd2, torch.stack(hidden, dim=1).view(B * L, D), wd2.t()).view(B, L, -1)
 
     def _rollout_fused(self, q: Tensor, tactile: Tensor, command: Tensor) -> Tensor:
         """Teacher forcing with sensor-only inputs: every input is known, so one fused LSTM call does it."""

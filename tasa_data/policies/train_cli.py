@@ -180,23 +180,22 @@ def _report(metrics: dict) -> None:
 
 
 def run_selftouch(cfg: SelftouchArgs) -> int:
-    from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
-    from tasa_data.policies.training import TrainingError, train_selftouch
+    # SelftouchSettings, not TasaSelftouchConfig: lerobot is imported when the first checkpoint is written, so a
+    # fresh run reaches its first step after torch and the dataset alone (docs/training.md, "Speed").
+    from tasa_data.policies.training import SelftouchSettings, TrainingError, train_selftouch
 
     _check_push(cfg)
     opts = _run_options(cfg, cfg.epochs, cfg.batch_size, cfg.lr, cfg.steps_per_call)
     try:
-        config = TasaSelftouchConfig(
-            device="cpu",
+        config = SelftouchSettings(
+            profile=_profile(cfg),
             pairing=cfg.pairing,
             aux_target=cfg.aux_target,
             aux_loss_weight=cfg.aux_loss_weight,
             tactile_loss_weight=cfg.tactile_loss_weight,
             dropout=cfg.dropout,
             optimizer_lr=cfg.lr,
-            push_to_hub=False,
         )
-        config.set_profile(_profile(cfg))
         _report(train_selftouch(opts, config))
     except (TrainingError, ValueError) as e:
         raise CliError(str(e)) from None

@@ -19,11 +19,14 @@ import numpy as np
 import torch
 
 from tasa_data.datasets.loading import EpisodeArrays, load_episodes
+from tasa_data.hand import HandProfile
 from tasa_data.policies import checkpoints
 from tasa_data.policies.scaling import minmax_stats
 
 if TYPE_CHECKING:
     from lerobot.policies.pretrained import PreTrainedPolicy
+
+    from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +35,69 @@ STATE, TACTILE, ACTION = "observation.state", "observation.tactile", "action"
 
 class TrainingError(ValueError):
     """A training run cannot start or continue; the message says what to change."""
+
+
+# TasaSelftouchConfig's choices and Table I widths, repeated here so that phase 1 reaches its first step without
+# importing lerobot (tests check they agree with the config class).
+SELFTOUCH_PAIRINGS = ("prev", "same")
+SELFTOUCH_AUX_TARGETS = ("state", "command", "none")
+SELFTOUCH_ENCODER_DIMS = (64, 128)
+SELFTOUCH_DECODER_DIMS = (64,)
+
+
+@dataclass
+class SelftouchSettings:
+    """What phase 1 needs before its first step, without lerobot: the fields of `TasaSelftouchConfig` that
+    tasa-train sets. `build()` makes the real config (importing lerobot) when the first checkpoint is written;
+    `train_selftouch` takes either this or a `TasaSelftouchConfig`.
+    """
+
+    profile: HandProfile
+    pairing: str = "prev"
+    aux_target: str = "state"
+    aux_loss_weight: float = 1.0
+    tactile_loss_weight: float = 1.0
+    dropout: float = 0.2
+    optimizer_lr: float = 1e-3
+    encoder_dims: tuple[int, ...] = SELFTOUCH_ENCODER_DIMS
+    decoder_dims: tuple[int, ...] = SELFTOUCH_DECODER_DIMS
+
+    def __post_init__(self) -> None:
+        # The same checks as TasaSelftouchConfig.__post_init__, so a bad flag fails before training, not after.
+        if self.pairing not in SELFTOUCH_PAIRINGS:
+            raise TrainingError(f"tasa_selftouch: pairing {self.pairing!r} must be one of {SELFTOUCH_PAIRINGS}")
+        if self.aux_target not in SELFTOUCH_AUX_TARGETS:
+            raise TrainingError(
+                f"tasa_selftouch: aux_target {self.aux_target!r} must be one of {SELFTOUCH_AUX_TARGETS}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise TrainingError(f"tasa_selftouch: dropout {self.dropout} must be in [0, 1)")
+
+    @property
+    def input_dim(self) -> int:
+        return self.profile.selftouch_input_dim
+
+    @property
+    def output_dim(self) -> int:
+        return self.profile.selftouch_output_dim
+
+    def build(self) -> TasaSelftouchConfig:
+        from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
+
+        config = TasaSelftouchConfig(
+            device="cpu",
+            pairing=self.pairing,
+            aux_target=self.aux_target,
+            aux_loss_weight=self.aux_loss_weight,
+            tactile_loss_weight=self.tactile_loss_weight,
+            dropout=self.dropout,
+            optimizer_lr=self.optimizer_lr,
+            encoder_dims=list(self.encoder_dims),
+            decoder_dims=list(self.decoder_dims),
+            push_to_hub=False,
+        )
+        config.set_profile(self.profile)
+        return config
 
 
 @dataclass
@@ -234,21 +300,60 @@ def selftouch_tensors(
     return torch.from_numpy(X).to(device), torch.from_numpy(Y).to(device)
 
 
+def check_profile(arrays: EpisodeArrays, profile: HandProfile, policy: str) -> None:
+    """The dataset's joint and tactile widths must match the hand profile (checked before training starts)."""
+    if (arrays.n_joints, arrays.n_tactile) != (profile.n_joints, profile.n_tactile):
+        raise TrainingError(
+            f"{policy}: the dataset has {arrays.n_joints} joints / {arrays.n_tactile} tactile values but the hand "
+            f"profile (active_fingers={list(profile.active_fingers)}, taxel_rows={list(profile.taxel_rows)}) gives "
+            f"{profile.n_joints} / {profile.n_tactile}: pass --hand matching the dataset"
+        )
+
+
 def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
-    """Phase 1 with the fused step. `config` is a TasaSelftouchConfig (profile, sizes, pairing, weights)."""
-    from tasa_data.policies.fused_fcn import FusedFCNTrainer
-    from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
-    from tasa_data.policies.processor_tasa_selftouch import make_tasa_selftouch_pre_post_processors
+    """Phase 1 with the fused step. `config` is a TasaSelftouchConfig or a SelftouchSettings (profile, sizes,
+    pairing, weights).
+
+    A fresh run trains from the first step without lerobot: the FCN's layers are built as `TableIFCN` (the
+    same initial weights as the policy's, same seed), and the lerobot policy and processors are made when the
+    first checkpoint is written (lerobot's import is most of a cold start). A resumed run loads its policy first.
+    """
+    from tasa_data.policies.fused_fcn import FusedFCNTrainer, TableIFCN
 
     device, resume_from, train, val, load_s = start_run(opts)
-    policy, config, stats = build_or_resume(TasaSelftouchPolicy, config, train, resume_from, opts.seed, device)
-    pre, post = make_tasa_selftouch_pre_post_processors(config, dataset_stats=stats)
+    p = config.profile
+    check_profile(train, p, "tasa_selftouch")
+    policy: Any = None
+    pre: Any = None
+    post: Any = None
+    if resume_from is not None:
+        policy_cls = _selftouch_policy_class()
+        policy, config, stats = build_or_resume(policy_cls, config, train, resume_from, opts.seed, device)
+        fcn: Any = policy.fcn
+    else:
+        stats = dataset_stats(train)
+        torch.manual_seed(opts.seed)
+        enc, dec = list(config.encoder_dims), list(config.decoder_dims or [])
+        fcn = TableIFCN(config.input_dim, config.output_dim, enc, dec, config.dropout).to(device)
+
+    def ensure_policy() -> Any:
+        """The lerobot policy and processors (built once, at the first checkpoint of a fresh run)."""
+        nonlocal policy, config, pre, post
+        if policy is None:
+            if isinstance(config, SelftouchSettings):
+                config = config.build()
+            with torch.random.fork_rng(devices=[]):  # its own random init is overwritten by the trained weights
+                policy, config, _ = build_or_resume(_selftouch_policy_class(), config, train, None, opts.seed, device)
+        if pre is None:
+            from tasa_data.policies.processor_tasa_selftouch import make_tasa_selftouch_pre_post_processors
+
+            pre, post = make_tasa_selftouch_pre_post_processors(config, dataset_stats=stats)
+        return policy
 
     X, Y = selftouch_tensors(train, stats, config.pairing, config.aux_target, device)
     Xv = Yv = None
     if val is not None:
         Xv, Yv = selftouch_tensors(val, stats, config.pairing, config.aux_target, device)
-    p = config.profile
     w_aux = 0.0 if config.aux_target == "none" else config.aux_loss_weight
     colw = torch.cat(
         [
@@ -256,7 +361,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
             torch.full((p.n_joints,), w_aux / p.n_joints),
         ]
     )
-    trainer = FusedFCNTrainer(policy.fcn, colw, config.dropout, lr=opts.lr, device=device)
+    trainer = FusedFCNTrainer(fcn, colw, config.dropout, lr=opts.lr, device=device)
 
     gen = torch.Generator(device=device)
     gen.manual_seed(opts.seed)
@@ -295,7 +400,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         )
 
     def checkpoint(epoch: int) -> None:
-        trainer.write_to(policy.fcn)
+        trainer.write_to(ensure_policy().fcn)
         checkpoints.save_checkpoint(
             opts.output_dir,
             epoch * steps_per_epoch,
@@ -390,6 +495,12 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     checkpoints.write_metrics(opts.output_dir, metrics)
     checkpoints.plot_curve(opts.output_dir, history, "tasa_selftouch")
     return metrics
+
+
+def _selftouch_policy_class() -> type[PreTrainedPolicy]:
+    from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
+
+    return TasaSelftouchPolicy
 
 
 def _scalers(policy: Any) -> dict[str, Any]:

@@ -9,18 +9,23 @@ deterministic fake for `fake` and `sim`. `BUILTIN_BACKENDS` is the table the reg
 from __future__ import annotations
 
 import itertools
-import math
 import os
-from collections.abc import Callable
-
-import numpy as np
 
 from tasa_data.drivers.allegro.driver import AllegroConfig
 from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
 from tasa_data.drivers.xela.driver import XelaConfig
-from tasa_data.hand import HandProfile
 from tasa_data.recorders.camera import CameraConfig
+from tasa_data.recorders.fake_devices import fake_leader_calibration, scripted_operator
 from tasa_data.recorders.rig_context import Factory, RigContext, RigError
+
+__all__ = ["BUILTIN_BACKENDS", "FAKE_ALLEGRO_WATCHDOG_S", "fake_leader_calibration", "scripted_operator"]
+
+_FAKES = "tasa_data.recorders.fake_devices"
+
+
+def _readers_apart(ctx: RigContext) -> bool:
+    """Whether the leader and XELA readers run in processes of their own (RigConfig.reader_isolation)."""
+    return ctx.reader_isolation == "process"
 
 
 # ----- real -----
@@ -31,6 +36,10 @@ def _leader_real(ctx: RigContext, cfg: DynamixelLeaderConfig):
         raise RigError(
             "the leader has no calibration: set devices.leader.config.calibration_path to the JSON from tasa-calibrate"
         )
+    if _readers_apart(ctx):
+        from tasa_data.drivers.dynamixel.process import DynamixelLeaderProcess
+
+        return DynamixelLeaderProcess(cfg, profile=ctx.profile)  # the sync-read loop opens the port in its process
     return DynamixelLeader(cfg, profile=ctx.profile)
 
 
@@ -43,6 +52,10 @@ def _allegro_real(ctx: RigContext, cfg: AllegroConfig):
 def _xela_real(ctx: RigContext, cfg: XelaConfig):
     from tasa_data.drivers.xela.driver import XelaStream
 
+    if _readers_apart(ctx):
+        from tasa_data.drivers.xela.process import XelaStreamProcess
+
+        return XelaStreamProcess(cfg, profile=ctx.profile)  # the websocket client in its own process
     return XelaStream(cfg, profile=ctx.profile)
 
 
@@ -54,43 +67,26 @@ _channel_ids = itertools.count()
 FAKE_ALLEGRO_WATCHDOG_S = 1.0
 
 
-def fake_leader_calibration(profile: HandProfile, ids: tuple[int, ...]):
-    """An identity leader calibration (leader angle = follower angle), for fake rigs."""
-    from tasa_data.drivers.dynamixel.calibration import LeaderCalibration
-
-    n = profile.n_joints
-    return LeaderCalibration(
-        id="fake-identity",
-        signs=(1.0,) * n,
-        offsets=(0.0,) * n,
-        scales=(1.0,) * n,
-        servo_ids=tuple(ids),
-        joint_names=tuple(profile.joint_names),
-    )
-
-
-def scripted_operator(profile: HandProfile, seed: int = 0, amplitude: float = 0.25) -> Callable[[float], np.ndarray]:
-    """Follower joint angles over time for a fake operator: slow sinusoids around the middle of each range."""
-    rng = np.random.default_rng(seed)
-    lo, hi = profile.joint_limits[:, 0], profile.joint_limits[:, 1]
-    centre = (lo + hi) / 2
-    freq = rng.uniform(0.1, 0.4, size=profile.n_joints)
-    phase = rng.uniform(0, 2 * math.pi, size=profile.n_joints)
-    amp = np.minimum(amplitude, (hi - lo) / 2 * 0.8)
-
-    def q(t: float) -> np.ndarray:
-        return centre + amp * np.sin(2 * math.pi * freq * t + phase)
-
-    return q
-
-
 def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
     from tasa_data.drivers.dynamixel.driver import DynamixelLeader
     from tasa_data.drivers.dynamixel.fake import FakeDynamixelChain
 
     ids = cfg.resolved_ids(ctx.profile)
-    chain = FakeDynamixelChain(ids, seed=ctx.seed)
     cal = fake_leader_calibration(ctx.profile, ids)
+    if cfg.baudrate == DynamixelLeaderConfig.baudrate:
+        # A U2D2 leader runs at 1 Mbaud or more (docs/hardware.md); at the factory 57600 the fake chain's wire time
+        # alone holds eight servos to about 40 reads a second. The simulated rig's leader runs at 1 Mbaud too.
+        cfg.baudrate = 1_000_000
+    if _readers_apart(ctx):
+        from tasa_data.drivers.dynamixel.process import DynamixelLeaderProcess
+
+        # The chain and its scripted operator run in the leader's reader process, beside the reader.
+        spec = (f"{_FAKES}:scripted_leader_chain", {"ids": ids, "seed": ctx.seed, "profile": ctx.profile})
+        remote = DynamixelLeaderProcess(cfg, profile=ctx.profile, serial_factory=spec)
+        remote.set_calibration(cal)
+        ctx.fakes["leader"] = remote.remote_fake()
+        return remote
+    chain = FakeDynamixelChain(ids, seed=ctx.seed)
     motion = scripted_operator(ctx.profile, ctx.seed)
     chain.set_position_source(lambda t: [int(c) for c in cal.follower_to_counts(motion(t))])
     ctx.fakes["leader"] = chain
@@ -111,17 +107,32 @@ def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
     # with a real adapter.
     link_dir = tempfile.mkdtemp(prefix="tasa-fake-can-")
     hand_socket = os.path.join(link_dir, "hand.sock")
-    link = CanLinkBus(hand_socket)
-    fake = SimulatedAllegro(channel, handedness=ctx.profile.handedness, profile=ctx.profile, bus=link)
-    fake.start()
-    ctx.fakes["allegro"] = fake
     ctx.cleanup.append(lambda: os.rmdir(link_dir) if os.path.isdir(link_dir) else None)
-    ctx.cleanup.append(link.shutdown)
-    ctx.cleanup.append(fake.stop)
+    if _readers_apart(ctx):
+        from tasa_data.drivers.allegro.protocol import AllegroError
+        from tasa_data.drivers.reader_process import ReaderProcess, RemoteFake
+
+        # The simulated hand in a process of its own (the fake rig then shares no GIL with the recorder at all).
+        host = ReaderProcess(
+            "fake-allegro", f"{_FAKES}:SimulatedHandHost", [], f"simulated Allegro hand on {hand_socket}", AllegroError
+        )
+        kwargs = {"channel": channel, "handedness": ctx.profile.handedness, "profile": ctx.profile}
+        host.start((hand_socket, kwargs))
+        ctx.cleanup.append(host.stop)
+        ctx.fakes["allegro"] = RemoteFake(host, "simulated Allegro hand")
+    else:
+        link = CanLinkBus(hand_socket)
+        fake = SimulatedAllegro(channel, handedness=ctx.profile.handedness, profile=ctx.profile, bus=link)
+        fake.start()
+        ctx.fakes["allegro"] = fake
+        ctx.cleanup.append(link.shutdown)
+        ctx.cleanup.append(fake.stop)
     cfg.interface, cfg.channel, cfg.bus_kwargs = INTERFACE, channel, {"peer": hand_socket}
-    # The fake's 333 Hz stream is a Python thread: on a loaded machine it can pause for tens of ms, which the
-    # real hand never does. A wider watchdog keeps fake rigs usable there; the real default stays 15 ms.
+    # The fake's 333 Hz stream is a Python thread (in its own process with reader_isolation "process"): on a loaded
+    # machine it can pause for tens of ms, which the real hand never does. A wider watchdog keeps fake rigs usable
+    # there; the real default stays 15 ms.
     cfg.watchdog_s = max(cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
+    cfg.simulated = True  # a watchdog trip says the fake hand fell behind, not that a cable is loose
     return make_allegro_hand(cfg, profile=ctx.profile)
 
 
@@ -129,6 +140,17 @@ def _xela_fake(ctx: RigContext, cfg: XelaConfig):
     from tasa_data.drivers.xela.driver import XelaStream
     from tasa_data.drivers.xela.fake import FakeXelaServer
 
+    if _readers_apart(ctx):
+        from tasa_data.drivers.xela.process import XelaStreamProcess
+
+        # The fake server runs in the XELA reader's process, beside the client.
+        kwargs = {"layout": "per_tip", "rate_hz": 100.0, "profile": ctx.profile, "seed": ctx.seed}
+        cfg.fingertip_map = "per_tip"
+        remote = XelaStreamProcess(
+            cfg, profile=ctx.profile, fake=("tasa_data.drivers.xela.fake:FakeXelaServer", kwargs)
+        )
+        ctx.fakes["xela"] = remote.remote_fake()
+        return remote
     server = FakeXelaServer(layout="per_tip", rate_hz=100.0, profile=ctx.profile, seed=ctx.seed)
     server.start()
     ctx.fakes["xela"] = server
@@ -142,6 +164,27 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
     from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
     sim = ctx.get_sim()
+    shared = getattr(sim, "leader_counts_board", None)
+    if _readers_apart(ctx) and callable(shared):
+        from tasa_data.drivers.dynamixel.process import DynamixelLeaderProcess
+
+        # The world keeps the leader's counts in shared memory; a fake chain in the reader process serves them.
+        board, slot = shared()
+        sim_cfg = sim.leader_config()
+        kwargs = {"ids": sim_cfg.resolved_ids(ctx.profile), "seed": ctx.seed, "board": board, "slot": slot}
+        remote = DynamixelLeaderProcess(
+            sim_cfg,
+            profile=ctx.profile,
+            serial_factory=(f"{_FAKES}:shared_leader_chain", kwargs),
+            pass_fds=(board["fd"],),
+        )
+        if remote.calibration is None and getattr(sim, "calibration", None) is not None:
+            remote.set_calibration(sim.calibration)
+        ctx.fakes["leader"] = remote.remote_fake()
+        use = getattr(sim, "use_leader_chain", None)
+        if callable(use):
+            use(ctx.fakes["leader"])  # the sim's fault knobs reach the chain the reader reads
+        return remote
     leader = DynamixelLeader(sim.leader_config(), serial=sim.leader_serial(), profile=ctx.profile)
     cal = getattr(sim, "leader_calibration", None)
     if leader.calibration is None and cal is not None:
@@ -155,12 +198,17 @@ def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
     sim_cfg = ctx.get_sim().allegro_config()
     # The simulated hand is a Python thread too: 1 s, or wider where the rig config asks for it.
     sim_cfg.watchdog_s = max(cfg.watchdog_s, sim_cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
+    sim_cfg.simulated = True
     return make_allegro_hand(sim_cfg, profile=ctx.profile)
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):
     from tasa_data.drivers.xela.driver import XelaStream
 
+    if _readers_apart(ctx):
+        from tasa_data.drivers.xela.process import XelaStreamProcess
+
+        return XelaStreamProcess(ctx.get_sim().xela_config(), profile=ctx.profile)
     return XelaStream(ctx.get_sim().xela_config(), profile=ctx.profile)
 
 

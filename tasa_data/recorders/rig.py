@@ -72,7 +72,9 @@ class Rig:
     ) -> None:
         self.config = config
         self.profile = profile
-        self.ctx = RigContext(profile, task, dict(condition or {}), seed, config.sim_preset)
+        self.ctx = RigContext(
+            profile, task, dict(condition or {}), seed, config.sim_preset, reader_isolation=config.reader_isolation
+        )
         self.leader: Any = None
         self.hand: Any = None
         self.xela: Any = None
@@ -81,6 +83,8 @@ class Rig:
         # Every stream's latest sample in shared memory, for the tick process (see _open_board).
         self.board: SampleBoard | None = None
         self._listeners: list[tuple[Any, str, Callable]] = []
+        self._published: list[tuple[Any, str]] = []  # (reader process, slot) publishing into the board
+        self._spawned: list[Any] = []  # readers whose process was started, connected or not
 
     @property
     def kind(self) -> str:
@@ -123,6 +127,15 @@ class Rig:
             self.hand = self._build("allegro", self.config.allegro)
             self.leader = self._build("leader", self.config.leader)
             devices += [("xela", self.xela), ("allegro", self.hand), ("leader", self.leader)]
+            # Readers in processes of their own start their interpreters side by side; connect() waits for each.
+            for name, dev in devices:
+                spawn = getattr(dev, "spawn", None)
+                if callable(spawn):
+                    self._spawned.append(dev)
+                    try:
+                        spawn()
+                    except Exception as e:
+                        raise RigError(f"{name} ({getattr(self.config, name).backend}) did not start: {e}") from e
             for name, dev in devices:
                 try:
                     dev.connect()
@@ -138,7 +151,7 @@ class Rig:
         return self
 
     def _open_board(self) -> None:
-        """Publish each device's new samples, on the device's own thread, into a `SampleBoard`.
+        """Publish each device's new samples, on the device's own thread or reader process, into a `SampleBoard`.
 
         The tick process reads the board (and the Allegro PD process's own state block) at each deadline, so
         the 10 Hz clock does not wait for this process. Devices without the listener hooks (a custom backend)
@@ -148,14 +161,18 @@ class Rig:
         slots = [SlotSpec("leader", (profile.n_joints,)), SlotSpec("tactile", (profile.n_tactile,))]
         specs = self.camera_specs() if self.camera is not None else []
         slots += [SlotSpec(c.stream, (c.height, c.width, c.channels), "uint8") for c in specs]
+
+        def publishes(device: Any) -> bool:
+            return hasattr(device, "publish_into") or hasattr(device, "add_sample_listener")
+
         if not (
-            hasattr(self.leader, "add_sample_listener")
-            and hasattr(self.xela, "add_sample_listener")
+            publishes(self.leader)
+            and publishes(self.xela)
             and (self.camera is None or hasattr(self.camera, "add_frame_listener"))
         ):
             return
         board = self.board = SampleBoard(slots)
-        leader, n_tactile = self.leader, profile.n_tactile
+        leader, xela, n_tactile = self.leader, self.xela, profile.n_tactile
 
         def on_leader(_sample: Any) -> None:
             r = leader.follower_targets()  # cached per sample: teleop's call for the same sample is free
@@ -165,8 +182,22 @@ class Rig:
         def on_tactile(sample: Any) -> None:
             board.publish("tactile", sample.values.reshape(n_tactile), sample.timestamp_ns)
 
-        self._listen(self.leader, "sample", on_leader)
-        self._listen(self.xela, "sample", on_tactile)
+        # A reader in its own process publishes from there (it also publishes its newest sample at once);
+        # an in-process driver from its thread, through a listener.
+        if hasattr(leader, "publish_into"):
+            leader.publish_into(board, "leader")
+            self._published.append((leader, "leader"))
+        else:
+            self._listen(leader, "sample", on_leader)
+            on_leader(None)  # a sample that arrived before the listener did
+        if hasattr(xela, "publish_into"):
+            xela.publish_into(board, "tactile")
+            self._published.append((xela, "tactile"))
+        else:
+            self._listen(xela, "sample", on_tactile)
+            x = xela.latest()
+            if x is not None:
+                on_tactile(x)
         for c in specs:
             stream = c.stream
 
@@ -183,11 +214,6 @@ class Rig:
                     )
 
             self._listen(self.camera, "frame", on_frame)
-        # Samples that arrived before the listeners did.
-        on_leader(None)
-        x = self.xela.latest()
-        if x is not None:
-            on_tactile(x)
 
     def _listen(self, device: Any, kind: str, fn: Callable) -> None:
         getattr(device, f"add_{kind}_listener")(fn)
@@ -198,6 +224,10 @@ class Rig:
             with contextlib.suppress(Exception):
                 getattr(device, f"remove_{kind}_listener")(fn)
         self._listeners.clear()
+        for device, slot in reversed(self._published):
+            with contextlib.suppress(Exception):
+                device.stop_publishing(slot)
+        self._published.clear()
         board, self.board = self.board, None
         if board is not None:
             board.close()
@@ -207,7 +237,12 @@ class Rig:
         for dev in reversed(self._connected):
             with contextlib.suppress(Exception):
                 dev.disconnect()
+        for dev in self._spawned:  # started but never connected (another device failed first): stop them too
+            if dev not in self._connected:
+                with contextlib.suppress(Exception):
+                    dev.disconnect()
         self._connected.clear()
+        self._spawned.clear()
         for fn in reversed(self.ctx.cleanup):
             with contextlib.suppress(Exception):
                 fn()

@@ -17,6 +17,7 @@ from tasa_data.recorders.camera import CameraConfig
 
 DEVICES = ("leader", "allegro", "xela", "camera")
 RIG_KINDS = ("real", "sim", "fake")
+READER_ISOLATION = ("process", "thread")
 
 
 @dataclass
@@ -63,6 +64,14 @@ class RigConfig:
     camera: CameraDevice | None = None
     # Simulated world preset (backend `sim` only).
     sim_preset: str = "default"
+    # Where the leader's sync-read loop and the XELA client run: "process" (each in a reader process of its own,
+    # publishing into shared memory, out of reach of the recorder's GIL; on fake rigs the fake devices run there
+    # too) or "thread" (threads of the recorder, as before).
+    reader_isolation: str = "process"
+
+    def __post_init__(self) -> None:
+        if self.reader_isolation not in READER_ISOLATION:
+            raise ValueError(f"reader_isolation must be one of {READER_ISOLATION}, got {self.reader_isolation!r}")
 
     def with_backend(self, backend: str) -> RigConfig:
         """The same config with every device on one backend (`--rig sim` / `--rig fake`)."""

@@ -24,6 +24,9 @@ class RigContext:
     preset: str
     sim: Any = None  # the SimRig, when a device uses the sim backend
     fakes: dict[str, Any] = field(default_factory=dict)
+    # RigConfig.reader_isolation: "process" puts the leader and XELA readers (and their fakes) in processes of
+    # their own.
+    reader_isolation: str = "process"
     cleanup: list[Callable[[], None]] = field(default_factory=list)
 
     def get_sim(self) -> Any:

@@ -7,17 +7,21 @@ point and axes are, and moves the follower target by a damped least-squares step
 Jacobian toward
 
 - phase 1 (align, `preset.expert_align_s`): the leading point on the fixture's axis, before the entrance,
-  the lead's and the clip's leading direction along the insertion axis, the coin's face square to the slot
-  (a lead is round: its roll is free; a coin is a disc: its turn in its own plane is free);
+  the lead's leading direction along the insertion axis, the coin's and the clip's face square to the slot
+  and the sheet (a lead is round: its roll is free; a coin is a disc: its turn in its own plane is free; the
+  clip goes on where it is along the sheet's edge);
 - phase 2 (insert): once aligned inside the fixture's clearance, the target depth grows at
   `preset.expert_speed_m_s` up to the task's depth (lead end 4 mm deep, 60 % of the coin through the slot,
-  30 % of the clip on the sheet) plus a margin; blocked on the rim it backs off and realigns; inside the
-  fixture it only pushes along the axis; then it holds there.
+  30 % of the clip on the sheet) plus a margin; blocked on the rim, or caught at the entrance out of line,
+  it backs off and realigns; inside the fixture it only pushes along the axis (slowly where the pads ride on
+  the fixture); then it holds there.
 
 The grip is kept by a separation target on the fingertips (the object's thickness less
-`preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings. The Jacobian maps
-joint motion to motion of the object as if it stuck in the pads (the object's pose in the pinch frame is
-re-read every tick, so a slip is seen and corrected, not assumed away).
+`preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings (the clip: the settled
+grip force). The Jacobian maps joint motion to motion of the object as if it stuck in the pads: the lead
+in the pinch frame, a flat object (coin, clip) at the pads' material points with the tips' centre line
+square to its face (`Expert._grasp_jacobian`). The object's pose is re-read every tick, so a slip is seen
+and corrected, not assumed away.
 
 DART (Laskey et al. 2017): a demonstration executes the expert's command plus noise (`DartNoise`, an
 Ornstein-Uhlenbeck process per joint, `preset.dart_sigma_rad`, `preset.dart_tau_s`) and records the
@@ -34,15 +38,25 @@ from tasa_data.sim.mujoco.objects import leading_point, object_axes
 from tasa_data.sim.mujoco.world import MujocoWorld
 
 _FD_STEP_RAD = 1e-4
-# Where the task Jacobian is taken, per task (chosen by trial on the training cells): the lead and the clip
-# are steered best from the measured pinch (they creep and turn in the grip); the coin, held flat between the
-# pads, from the commanded one (the measured pinch's Jacobian makes its face alignment oscillate).
-_JACOBIAN_AT_MEASURED = {"pencil": True, "coin": False, "clip": True}
-# How much of the object's measured orientation error the expert corrects per tick, against its position
-# error: fully for the lead's and the clip's axis; slowly for the coin's face (held flat between the pads, it
-# turns with the pads' compliance, and a fast correction makes it oscillate). The clip's face is not steered.
-_CLIP_ALONG_GAIN = 0.1
-_ORIENTATION_GAIN = {"pencil": 1.0, "coin": 0.2, "clip": 1.0}
+# How the object moves with the joints, per task. The lead (round, it rolls between the pads) is taken as stuck in
+# the pinch frame of the measured joints. The coin and the clip (flat, pressed between the pads) are taken as
+# stuck to the pads' material points at the two contacts, with the tips' centre line held square to their face
+# (`Expert._grasp_jacobian`): turning the pinch frame alone shears a flat grasp, which the pads' friction resists
+# (the joints then lag the command and the face does not turn: a coin moved to the right slot tilted 3 deg and
+# stayed there).
+_GRASP_MODEL = {"pencil": False, "coin": True, "clip": True}
+# How a flat object's grip is held: the coin by the commanded tip separation (the object's thickness less
+# `preset.grip_squeeze_m`, as the lead); the clip as the settled grip force (the sheet drags on its plates while it
+# slides on, and a separation target then let the grip fade below the hold force in the big clip's longer moves).
+_GRIP_AS_FORCE = {"pencil": False, "coin": False, "clip": True}
+# A flat grasp: the loop gain is this many times `preset.expert_gain` (DART's noise moves the rim by about the
+# slot's clearance; a faster loop holds it in line).
+_FLAT_GAIN_SCALE = 2.5
+# The lateral and the orientation error the expert acts on are capped here (every task): the coin's 6 mm to a side
+# slot goes as a steady slide, not a jerk that turns it in the grip, and a 2.0 mm lead knocked off line by DART in
+# front of the bore is brought back without the lunge that turned it 5-25 deg in the grip (7/10 at -20 deg before).
+_MAX_ERR_M = 0.0005
+_STUCK_S = 0.25  # a flat object at the entrance, out of line this long: the rim has caught; lift off, realign
 _MAX_STEP_RAD = 0.02  # largest change of the target in one control tick (norm over the joints)
 _DEPTH_MARGIN_M = 0.002  # the lead goes this much deeper than the predicate needs
 _SHARE_MARGIN = 0.08
@@ -117,10 +131,12 @@ class Expert:
         self.preset = p
         self.q_cmd = world.q_cmd.copy()  # the expert's clean command (the grip at reset)
         self.sep_star = self.spec.thickness - p.grip_squeeze_m
-        # Orientation rows: the leading axis (pencil, clip) and the face normal (coin, clip). A lead is round
-        # (its roll is free); a coin is a disc (a turn in its own plane changes nothing: its centre is steered).
-        self.use_axis = self.spec.task != "coin"
-        self.use_face = self.spec.task == "coin"
+        # Orientation rows: the leading axis (the lead) or the face normal (coin, clip). A lead is round (its roll
+        # is free); a coin is a disc (a turn in its own plane changes nothing: its rim's foremost point is steered);
+        # the clip's turn in the sheet's plane is left to the grasp (the predicate takes any place on the edge).
+        self.flat = _GRASP_MODEL[self.spec.task]
+        self.use_axis = not self.flat
+        self.use_face = self.flat
         self.rows = [0, 1, 2, *([3, 4, 5] if self.use_axis else []), *([6, 7, 8] if self.use_face else []), 9]
         if self.spec.task == "pencil":
             self.depth_goal = op.insert_depth_m + _DEPTH_MARGIN_M
@@ -132,6 +148,7 @@ class Expert:
         self.goal = self.start_depth  # the wanted depth of the leading point past the entrance (m)
         self.hold_depth: float | None = None
         self.retries = 0
+        self.stuck_s = 0.0
         # Alignment the expert waits for before entering: the lateral error across the tight direction and
         # the tilt, both well inside the fixture's clearance.
         if self.spec.task == "pencil":
@@ -147,10 +164,23 @@ class Expert:
         # A tight fixture (the coin's 0.25 mm) is entered at a third of the speed.
         self.entry_slowdown = 3.0 if clearance < 0.0005 else 1.0
         self.fk = TipKinematics(world)
-        self.jacobian_at_measured = _JACOBIAN_AT_MEASURED[self.spec.task]
-        self.orientation_gain = _ORIENTATION_GAIN[self.spec.task]
+        # The grip of a flat object is held as a force: the settled grip at reset, through the PD loop's stiffness
+        # as the pads see it (the grip force per metre of commanded squeeze).
+        f0 = world.grip_force()
+        self.grip0 = float(0.5 * (f0[world.i_idx] + f0[world.i_thb]))
+        self.grip_stiffness = max(self.grip0, p.hold_force_n) / p.grip_squeeze_m
         n = len(self.q_cmd)
         self._probe = np.vstack([np.zeros(n), _FD_STEP_RAD * np.eye(n)])
+
+    def pads_on_fixture(self) -> bool:
+        """Whether a fingertip touches the fixture (the pads reach the slot's rails as the coin goes in)."""
+        d, h = self.world.data, self.world.hand
+        n = d.ncon
+        if n == 0:
+            return False
+        geom = np.asarray(d.contact.geom[:n])
+        fixture = np.isin(geom, h.fixture_geom_ids).any(axis=1)
+        return bool((fixture & (h.geom_tip[geom] >= 0).any(axis=1)).any())
 
     def advance_goal(self, t: float, depth: float, lateral: float, tilt: float) -> float:
         """Move the wanted depth on: hold while aligning, slow near the entrance, back off when blocked."""
@@ -160,8 +190,19 @@ class Expert:
             self.goal = min(depth, 0.0) - _BACKOFF_M  # stuck on the rim: back off, realign, try again
             self.retries += 1
         aligned = lateral <= self.lateral_tol and tilt <= self.tilt_tol
+        at_rim = self.flat and -_ENTRY_ZONE_M / 4 < depth < _GUIDED_DEPTH_M
+        self.stuck_s = self.stuck_s + dt if at_rim and not aligned else 0.0
+        if self.stuck_s > _STUCK_S:
+            # At the entrance, out of line, for a while: the rim has caught. Lift off, realign, try again.
+            self.goal = min(depth, 0.0) - _BACKOFF_M
+            self.stuck_s = 0.0
+            self.retries += 1
         if t >= p.expert_align_s and (aligned or depth > _GUIDED_DEPTH_M):
             speed = p.expert_speed_m_s / (self.entry_slowdown if abs(depth) < _ENTRY_ZONE_M else 1.0)
+            if self.flat and depth > _GUIDED_DEPTH_M and self.pads_on_fixture():
+                # The pads ride on the fixture: go on slowly, never far ahead of the object.
+                speed = min(speed, p.expert_speed_m_s / 3.0)
+                self.goal = min(self.goal, depth + _TIGHT_LEAD_M)
             self.goal = min(self.goal + speed * dt, self.depth_goal)
         if self.entry_slowdown > 1.0 and -_ENTRY_ZONE_M / 2 < depth < _GUIDED_DEPTH_M:
             # A tight fixture is never pressed hard before the object is in: the wanted depth stays close to
@@ -175,6 +216,46 @@ class Expert:
         lead = m + np.einsum("bij,j->bi", R, lead_local)
         ax = np.einsum("bij,kj->bki", R, axes_local).reshape(len(q), -1) * self.preset.expert_orient_scale_m
         return np.hstack([lead, ax, sep[:, None]])
+
+    def _grasp_jacobian(self, q: np.ndarray, lead: np.ndarray, a: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(13, n): the object's motion per joint motion with the object stuck to the pads' material points.
+
+        Rows: leading point (3), scaled leading axis (3), scaled face normal (3), the squeeze of the pads' material
+        points toward each other (1: the grip held as a force; the caller puts the commanded separation there
+        where the grip is a separation target), and the scaled turn of the tips' centre line against the face
+        normal (3, held at zero: the tips turn with the object, they do not shear it).
+        """
+        i, j = self.world.i_idx, self.world.i_thb
+        pos, rot = self.fk(q[None] + self._probe)
+        cI, cT = pos[:, i], pos[:, j]
+        RI, RT = rot[:, i], rot[:, j]
+        rI, rT = self.world.kin.tip_radius[i], self.world.kin.tip_radius[j]
+        n = u * np.sign(u @ (cI[0] - cT[0]) or 1.0)
+        PI0, PT0 = cI[0] - rI * n, cT[0] + rT * n
+        locI, locT = RI[0].T @ (PI0 - cI[0]), RT[0].T @ (PT0 - cT[0])
+        PI = cI + RI @ locI
+        PT = cT + RT @ locT
+        d0 = PI0 - PT0
+        dd = (PI[1:] - PT[1:]) - d0
+        w_perp = np.cross(d0, dd) / float(d0 @ d0)
+
+        def spin(Rk: np.ndarray) -> np.ndarray:
+            A = Rk[1:] @ Rk[0].T
+            return 0.5 * np.stack([A[:, 2, 1] - A[:, 1, 2], A[:, 0, 2] - A[:, 2, 0], A[:, 1, 0] - A[:, 0, 1]], axis=-1)
+
+        w_par = 0.5 * ((spin(RI) + spin(RT)) @ n)[:, None] * n
+        om = w_perp - (w_perp @ n)[:, None] * n + w_par
+        M0 = 0.5 * (PI0 + PT0)
+        dM = 0.5 * ((PI[1:] + PT[1:]) - (PI0 + PT0))
+        dlead = dM + np.cross(om, lead - M0)
+        s = self.preset.expert_orient_scale_m
+        da = s * np.cross(om, a)
+        du = s * np.cross(om, u)
+        line = (cI - cT) / np.linalg.norm(cI - cT, axis=-1, keepdims=True)
+        dline = s * (line[1:] - line[0]) - s * np.cross(om, line[0])
+        squeeze = -(dd @ n)[:, None]  # the pads' material points pressed toward each other (grip)
+        cols = np.hstack([dlead, da, du, squeeze, dline])
+        return (cols / _FD_STEP_RAD).T
 
     def command(self) -> np.ndarray:
         """The expert's next follower target (n,) from the world's state now (call at the command rate)."""
@@ -209,28 +290,53 @@ class Expert:
         lead_star = st.fixture_pos + goal * e
         s = p.expert_orient_scale_m
         u_star = n_face * np.sign(n_face @ u or 1.0)
-        # The object's motion per joint motion (the object taken as stuck in the pads) about the measured joints
-        # or about the command (`_JACOBIAN_AT`); the grip's separation always about the command (what the PD
-        # loop squeezes toward).
-        Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
-        X = self._task(w.q[None] + self._probe, lead_local, axes_local) if self.jacobian_at_measured else Xc
-        J = ((X[1:] - X[0]) / _FD_STEP_RAD).T  # (10, n)
-        J[-1] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
+        if self.flat:
+            J = self._grasp_jacobian(w.q, lead, a, u)
+            Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
+        else:
+            # The object's motion per joint motion (the object taken as stuck in the pinch frame) about the measured
+            # joints; the grip's separation about the command (what the PD loop squeezes toward).
+            Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
+            X = self._task(w.q[None] + self._probe, lead_local, axes_local)
+            J = ((X[1:] - X[0]) / _FD_STEP_RAD).T  # (10, n)
+            J[-1] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
         err = np.hstack([lead_star - lead, s * (e - a), s * (u_star - u), self.sep_star - Xc[0, -1]])
-        err[3:9] *= self.orientation_gain
         if self.spec.task == "clip":
-            # Along the sheet's edge the clip may go anywhere (the predicate does not care): it is steered there
-            # slowly, so the grip does not turn it.
+            # Along the sheet's edge the clip goes on where it is (as a person clips a sheet): it is steered along
+            # the edge only to keep the whole clip on the sheet. Sliding it there turns it in the grip.
             s_edge = st.fixture_rot[:, 1]
-            err[:3] -= (1.0 - _CLIP_ALONG_GAIN) * (s_edge @ err[:3]) * s_edge
+            along = float(s_edge @ rel)
+            reach = 0.5 * (self.world.object_params.sheet_size_m - self.spec.dims["width"])
+            err[:3] += (np.clip(along, -reach, reach) - along - s_edge @ err[:3]) * s_edge
+        # The error across the axis and the orientation error are acted on up to _MAX_ERR_M: a far move goes as a
+        # steady slide, and a disturbance near the entrance is taken out without a jerk that turns the object.
+        along = (e @ err[:3]) * e
+        across = err[:3] - along
+        nrm = float(np.linalg.norm(across))
+        if nrm > _MAX_ERR_M:
+            across *= _MAX_ERR_M / nrm
+        err[:3] = across + along
+        nrm = float(np.linalg.norm(err[3:9]))
+        if nrm > _MAX_ERR_M:
+            err[3:9] *= _MAX_ERR_M / nrm
         if depth > _GUIDED_DEPTH_M:
             # In the fixture: it guides the object. Push along the axis only; correcting the pose against the
             # fixture's walls would pry the object out of the grasp.
             err[:3] = (e @ err[:3]) * e
             err[3:9] = 0.0
-        err, J = err[self.rows], J[self.rows]
+        if self.flat:
+            err = np.hstack([err, np.zeros(3)])
+            rows = [*self.rows, 10, 11, 12]
+            if _GRIP_AS_FORCE[self.spec.task]:
+                f = w.grip_force()
+                err[9] = (self.grip0 - 0.5 * (f[w.i_idx] + f[w.i_thb])) / self.grip_stiffness
+            else:
+                J[9] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
+        else:
+            rows = self.rows
+        err, J = err[rows], J[rows]
         step = J.T @ np.linalg.solve(J @ J.T + p.expert_damping * np.eye(len(err)), err)
-        step *= p.expert_gain
+        step *= p.expert_gain * (_FLAT_GAIN_SCALE if self.flat else 1.0)
         norm = float(np.linalg.norm(step))
         if norm > _MAX_STEP_RAD:
             step *= _MAX_STEP_RAD / norm

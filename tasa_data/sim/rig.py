@@ -33,7 +33,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -51,6 +51,8 @@ log = logging.getLogger(__name__)
 _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
+_LEADER_COUNTS_HZ = 500.0  # how often the sim-leader thread renews the shared leader counts
+_LEADER_COUNTS_SLOT = "leader_counts"
 _SIM_WATCHDOG_S = 1.0
 # Ground truth kept for ground_truth_at(): at least 3 s at the world's nominal rate, with margin for the world
 # loop's catch-up bursts on a loaded host.
@@ -89,6 +91,7 @@ class SimRig:
         self._active_idx = list(profile.active_joint_indices)
         self._cpu_s = 0.0  # CPU time the world took (stepping and readout), for stats()
         self._sim_s = 0.0  # simulated time since start / the last reset
+        self._counts_board: Any = None  # the leader's counts in shared memory (leader_counts_board())
         self._build_world(self.seed)
         self._build_fakes()
 
@@ -129,7 +132,7 @@ class SimRig:
 
         prof = self.profile
         self.leader_ids = tuple(range(1, prof.n_joints + 1))
-        self.chain = FakeDynamixelChain(self.leader_ids, seed=self.seed)
+        self.chain = self._local_chain = FakeDynamixelChain(self.leader_ids, seed=self.seed)
         # A calibration like tasa-calibrate's: horns at 180 deg (count 2048) for follower 0, same direction.
         self.calibration = LeaderCalibration(
             id=f"sim-{self.seed}",
@@ -211,6 +214,38 @@ class SimRig:
                 next_t = time.monotonic()
             self._stop.wait(max(0.0, delay))
 
+    def _leader_counts_loop(self) -> None:
+        board, period = self._counts_board, 1.0 / _LEADER_COUNTS_HZ
+        while not self._stop.is_set():
+            counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
+            board.publish(_LEADER_COUNTS_SLOT, counts, time.monotonic_ns())
+            self._stop.wait(period)
+
+    def leader_counts_board(self) -> tuple[dict[str, Any], str]:
+        """The leader's servo counts in shared memory, for a fake chain in another process (the leader's reader
+        process, which gets the board's fd with `pass_fds`): (the board's `describe()`, its slot). The
+        `sim-leader` thread renews them at 500 Hz from the operator, as the in-process chain's source does."""
+        if self._counts_board is None:
+            from tasa_data.drivers.board import SampleBoard, SlotSpec
+
+            board = SampleBoard([SlotSpec(_LEADER_COUNTS_SLOT, (len(self.leader_ids),), "int64")])
+            board.publish(_LEADER_COUNTS_SLOT, np.asarray(self._leader_counts(time.monotonic())), time.monotonic_ns())
+            self._counts_board = board
+            if self._started:
+                self._start_thread("sim-leader", self._leader_counts_loop)
+        return self._counts_board.describe(), _LEADER_COUNTS_SLOT
+
+    def use_leader_chain(self, chain: Any) -> None:
+        """The chain the recorder's leader actually reads, when it is not `self.chain` (the leader's reader process
+        serves `leader_counts_board()` from a chain of its own): fault injection (`self.chain`) then reaches it.
+        `leader_serial()` keeps the in-process chain."""
+        self.chain = chain
+
+    def _start_thread(self, name: str, fn) -> None:
+        th = threading.Thread(target=fn, name=name, daemon=True)
+        th.start()
+        self._threads.append(th)
+
     def _operator_loop(self) -> None:
         while not self._stop.wait(1.0):
             if self._operator is None:
@@ -255,9 +290,9 @@ class SimRig:
         self._t0 = time.monotonic()
         self._wall0, self._cpu_s, self._sim_s = time.monotonic(), 0.0, 0.0
         for name, fn in (("sim-world", self._world_loop), ("sim-operator", self._operator_loop)):
-            th = threading.Thread(target=fn, name=name, daemon=True)
-            th.start()
-            self._threads.append(th)
+            self._start_thread(name, fn)
+        if self._counts_board is not None:
+            self._start_thread("sim-leader", self._leader_counts_loop)
         self._started = True
         log.info("simulated rig started: task %s, preset %s, seed %d, CAN channel %s, XELA %s",
                  self.task.name, self.preset.name, self.seed, self.channel, self.xela.url)  # fmt: skip
@@ -275,6 +310,9 @@ class SimRig:
         if self._link_bus is not None:
             self._link_bus.shutdown()
             self._link_bus = None
+        if self._counts_board is not None:
+            self._counts_board.close()
+            self._counts_board = None
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self) -> SimRig:
@@ -295,7 +333,7 @@ class SimRig:
 
     def leader_serial(self):
         """The fake serial object for `DynamixelLeader(config, serial=...)`."""
-        return self.chain.serial()
+        return self._local_chain.serial()
 
     def allegro_config(self):
         """AllegroConfig for this rig's simulated hand: its CAN link (PD loop in its own process by default), or
@@ -311,11 +349,12 @@ class SimRig:
 
             return AllegroConfig(
                 interface=INTERFACE, channel=self.channel, bus_kwargs={"peer": self._hand_socket},
-                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S,
+                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S, simulated=True,
             )  # fmt: skip
         return AllegroConfig(
-            interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S
-        )
+            interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S,
+            simulated=True,
+        )  # fmt: skip
 
     def xela_config(self):
         """XelaConfig pointing at this rig's fake XELA server (start the rig first: the port is chosen then)."""

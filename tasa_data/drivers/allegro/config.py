@@ -94,6 +94,9 @@ class AllegroConfig:
     period_ms: int = 3
     # Torque off (zero PWM, then SYSTEM_OFF) when no complete set of position frames came for this long (s).
     watchdog_s: float = 0.015
+    # The hand is simulated (the fake rig's or the simulated world's, set by their backends): a watchdog trip then
+    # says the simulated hand fell behind (a starved host), not that a cable is loose.
+    simulated: bool = False
     # No set_targets for this long (s): hold the target in force instead of moving on towards an old goal.
     stale_target_s: float = 0.5
     # Largest change of any joint's target per control cycle (rad); 0.02 rad per 3 ms is 6.7 rad/s.

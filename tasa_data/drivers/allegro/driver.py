@@ -590,6 +590,12 @@ class AllegroHand:
         last_cycle_ns = mono()
         last_cycle_bus_ts = 0.0
         poll_s = min(wd_s, 0.05)
+        watchdog_hint = (
+            "the simulated hand fell behind: its process or thread did not run for that long, so the host is too "
+            "busy for the simulated devices (not a cable); give them CPU or widen --devices.allegro.config.watchdog_s"
+            if self.config.simulated
+            else "check the CAN cable, the adapter and the hand's power"
+        )
 
         try:
             while not self._stop.is_set():
@@ -602,7 +608,7 @@ class AllegroHand:
                             AllegroWatchdogError(
                                 f"Allegro hand on {self._where} sent no complete set of position frames for "
                                 f"{(t_arr - last_cycle_ns) / 1e6:.1f} ms (watchdog {wd_s * 1e3:.0f} ms): torque zeroed "
-                                "and servos turned off; check the CAN cable, the adapter and the hand's power"
+                                f"and servos turned off; {watchdog_hint}"
                             )
                         )
                         return

@@ -1,0 +1,109 @@
+"""`tasa-eval reproduce`: the paper's whole protocol as one resumable command (quick size end to end), and its
+sizes (the demo size fits `make demo`'s budget with n >= 10 in every cell of its table)."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import pytest
+
+from tasa_data.evaluation import cli as eval_cli
+from tasa_data.evaluation.reproduce import rollouts
+from tasa_data.evaluation.reproduce.plan import DEMO_PENCIL_CELLS, plan_for
+from tasa_data.evaluation.reproduce.steps import protocol
+
+
+def test_the_demo_size_rolls_out_ten_trials_per_cell_and_every_variant(tmp_path):
+    plan = plan_for("demo", tmp_path)
+    assert list(plan.tasks) == ["pencil"] and plan.variants == ("rt_only", "rt_self", "rt_ext")
+    pencil = plan.tasks["pencil"]
+    assert pencil.trials >= 10
+    cells = pencil.rollout_cells("pencil")
+    assert len(cells) == len(DEMO_PENCIL_CELLS)
+    from tasa_data.datasets.tasks import get_task
+
+    splits = {get_task("pencil").split(c) for c in cells}
+    assert splits == {"train", "test"}  # the demo's table shows generalisation too
+    assert len(pencil.train_cells("pencil")) == 9  # demonstrations on every training cell, as the paper
+
+
+def test_the_full_size_is_the_papers_protocol(tmp_path):
+    plan = plan_for("full", tmp_path)
+    assert (plan.self_touch_episodes, plan.self_touch_steps) == (200, 400)
+    assert {t: len(s.rollout_cells(t)) for t, s in plan.tasks.items()} == {"clip": 6, "coin": 9, "pencil": 25}
+    assert {t: len(s.train_cells(t)) for t, s in plan.tasks.items()} == {"clip": 4, "coin": 6, "pencil": 9}
+    assert all(s.trials == 10 for s in plan.tasks.values())
+    names = [s.name for s in protocol(plan)]
+    assert len(names) == len(set(names))  # one marker per step
+    assert names[-1] == "evaluate/totals"
+
+
+def test_bare_boolean_flags_are_switched_on():
+    argv = eval_cli.bare_flags(["--out", "x", "--quick", "--fresh"], eval_cli.ReproduceConfig)
+    assert argv == ["--out", "x", "--quick=true", "--fresh=true"]
+
+
+def _run(out, capsys, *extra: str) -> tuple[int, str]:
+    rc = eval_cli.main(["reproduce", "--out", str(out), "--quick", *extra])
+    captured = capsys.readouterr()
+    return rc, captured.out + captured.err
+
+
+@pytest.mark.e2e
+def test_quick_reproduce_writes_the_report_and_resumes_after_a_failure(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "paper"
+    real_trials = rollouts.run_trials
+
+    def crashing_trials(plan, task, variant):
+        if variant == "rt_self":  # killed half-way: a partial dataset (here: another's trials) and no marker
+            shutil.copytree(rollouts.rollout_root(plan, task, "rt_only"), rollouts.rollout_root(plan, task, variant))
+            raise RuntimeError("killed (a stub)")
+        real_trials(plan, task, variant)
+
+    monkeypatch.setattr(rollouts, "run_trials", crashing_trials)
+    rc, text = _run(out, capsys)
+    assert rc == 2
+    assert "step 'evaluate/rollout/pencil/rt_self' FAILED" in text and "killed (a stub)" in text
+    assert f"resume with:  tasa-eval reproduce --out={out} --size=quick" in text
+    markers = {p.stem for p in (out / ".reproduce").glob("*.json")}
+    assert "train--pencil--rt_ext" in markers and "evaluate--rollout--pencil--rt_only" in markers
+    assert "evaluate--rollout--pencil--rt_self" not in markers
+    assert not list((out / ".reproduce").glob("*.tmp"))  # markers are renamed into place
+
+    # The resume skips every finished step and does the failed one and the later ones.
+    monkeypatch.setattr(rollouts, "run_trials", real_trials)
+    rc, text = _run(out, capsys)
+    assert rc == 0, text
+    for done in ("generate/self_touch", "train/selftouch", "train/pencil/rt_self", "evaluate/rollout/pencil/rt_only"):
+        assert re.search(rf"\] {re.escape(done)}: .*: complete, skipped", text), done
+    assert "evaluate/rollout/pencil/rt_self done in" in text and "evaluate/totals done in" in text
+
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "size: **quick**" in report and "load average" in report and "| **total** |" in report
+    # The success table in the paper's layout (angle rows, diameter columns, the variants side by side).
+    assert "| angle \\ diameter | RT only: 0.7 |" in report and "RT+Self: 0.9 (t)" in report
+    assert re.search(r"\| -20 \| \d/2 \| \d/2 \|", report)
+    assert re.search(r"Fisher exact \(RT only vs RT\+Self, two-sided\): p = [\d.e-]+", report)
+    assert re.search(r"\| \*\*all tasks\*\* \| \d/4 = \d+% \[\d+-\d+%\]", report)
+    # r per tip (summed trace, all channels, Fz) and the PCA separation scores.
+    assert re.search(r"\| index_tip \| -?\d\.\d{3} \[", report) and re.search(r"\| thumb_tip \| -?\d\.\d{3} \[", report)
+    assert re.search(r"\| pencil \| Case A \(RT\) \| 4 \| 2 \| -?\d\.\d{3} \|", report)
+    assert re.search(r"\| pencil \| Case B \(RT \+ Self\) \| 4 \| 2 \| -?\d\.\d{3} \|", report)
+    for figure in (
+        "results/selftouch/selftouch.png",
+        "results/tables/pencil/success_table.png",
+        "results/pca/pencil/pca.png",
+    ):
+        assert f"]({figure})" in report and (out / figure).stat().st_size > 0
+    summary = json.loads((out / "results/tables/pencil/success_table.json").read_text())
+    # The partial dataset was replaced, not added to.
+    assert summary["policies"]["RT+Self"]["total"]["n"] == 4
+
+    # A third run has nothing left to do; a run of another size there is refused.
+    rc, text = _run(out, capsys)
+    assert rc == 0 and text.count("complete, skipped") == len(protocol(plan_for("quick", out)))
+    assert "ran 0 of" in (out / "report.md").read_text(encoding="utf-8")
+    rc = eval_cli.main(["reproduce", f"--out={out}", "--size=demo"])
+    assert rc == 2 and "holds a run of other sizes (quick)" in capsys.readouterr().err

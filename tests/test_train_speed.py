@@ -1,0 +1,73 @@
+"""tasa-train's fast paths keep the models and numbers of the plain ones: lerobot-free start-up of phase 1."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from policy_data import write_dataset
+
+from tasa_data.hand import get_profile
+from tasa_data.policies import configuration_tasa_selftouch as cst
+from tasa_data.policies import training
+from tasa_data.policies.fused_fcn import TableIFCN
+from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
+
+
+@pytest.mark.parametrize("hand", ["default", "four_finger"])
+def test_table_i_fcn_draws_the_policys_initial_weights(hand):
+    settings = training.SelftouchSettings(profile=get_profile(hand), dropout=0.1)
+    config = settings.build()
+    torch.manual_seed(3)
+    policy = TasaSelftouchPolicy(config)
+    torch.manual_seed(3)
+    fcn = TableIFCN(settings.input_dim, settings.output_dim, settings.encoder_dims, settings.decoder_dims, 0.1)
+    ref = policy.fcn.state_dict()
+    assert list(fcn.state_dict()) == list(ref)
+    for k, v in fcn.state_dict().items():
+        assert torch.equal(v, ref[k]), k
+    assert fcn.dropout_after() == policy.fcn.dropout_after()
+    assert str(fcn.net) == str(policy.fcn.net)
+
+
+def test_settings_repeat_the_config_defaults_and_checks():
+    assert training.SELFTOUCH_PAIRINGS == cst.PAIRINGS
+    assert training.SELFTOUCH_AUX_TARGETS == cst.AUX_TARGETS
+    default = cst.TasaSelftouchConfig(device="cpu", push_to_hub=False)
+    assert list(training.SELFTOUCH_ENCODER_DIMS) == default.encoder_dims
+    assert list(training.SELFTOUCH_DECODER_DIMS) == default.decoder_dims
+    s = training.SelftouchSettings(profile=get_profile("default"))
+    built = s.build()
+    for name in ("pairing", "aux_target", "aux_loss_weight", "tactile_loss_weight", "dropout", "optimizer_lr"):
+        assert getattr(built, name) == getattr(default, name), name
+    assert built.profile == default.profile
+    for bad in ({"pairing": "next"}, {"aux_target": "both"}, {"dropout": 1.0}):
+        with pytest.raises(training.TrainingError):
+            training.SelftouchSettings(profile=get_profile("default"), **bad)
+
+
+def test_fresh_selftouch_run_reaches_its_first_step_without_lerobot(tmp_path):
+    root = write_dataset(tmp_path / "st", n_episodes=4, length=60, test_every=2)
+    out = tmp_path / "run"
+    code = f"""
+import sys
+from tasa_data.policies import fused_fcn, train_cli
+seen = []
+orig = fused_fcn.FusedFCNTrainer.run
+def run(self, *a, **k):
+    seen.append(any(m == "lerobot" or m.startswith("lerobot.") for m in sys.modules))
+    return orig(self, *a, **k)
+fused_fcn.FusedFCNTrainer.run = run
+rc = train_cli.main(["selftouch", "--dataset.root={root}", "--output_dir={out}", "--epochs=3",
+                     "--progress=false", "--device=cpu"])
+print("RESULT", rc, seen[0], "lerobot" in sys.modules)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert "RESULT 0 False True" in proc.stdout, proc.stdout + proc.stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["epochs"] == 3 and m["first_step_at"] is not None
+    policy = TasaSelftouchPolicy.from_pretrained(out / "pretrained_model")
+    assert sum(p.numel() for p in policy.parameters()) == 29_884
