@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import os
 import socket
 import sys
 import threading
@@ -89,14 +90,29 @@ def test_nothing_binds_a_wildcard_address_in_the_package():
     assert not problems, "\n".join(problems)
 
 
+def _this_process_and_its_descendants() -> list[int]:
+    """This pid and every live descendant's (the rig's reader and fake-device processes), from /proc."""
+    parents: dict[int, int] = {}
+    for status in Path("/proc").glob("[0-9]*/status"):
+        with contextlib.suppress(OSError, ValueError, StopIteration):
+            ppid = next(line for line in status.read_text().splitlines() if line.startswith("PPid:"))
+            parents[int(status.parent.name)] = int(ppid.split()[1])
+    family = [os.getpid()]
+    for pid in family:  # grows while it is walked: breadth-first over the process tree
+        family.extend(child for child, parent in parents.items() if parent == pid and child not in family)
+    return family
+
+
 def _listening_addresses_of_this_process() -> list[str]:
-    """Local addresses of the TCP sockets this process listens on (from /proc)."""
+    """Local addresses of the TCP sockets this process and its descendants listen on (from /proc)."""
     inodes = set()
-    for fd in Path("/proc/self/fd").iterdir():
+    for pid in _this_process_and_its_descendants():
         with contextlib.suppress(OSError):
-            target = fd.readlink().as_posix()
-            if target.startswith("socket:["):
-                inodes.add(target[8:-1])
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                with contextlib.suppress(OSError):
+                    target = fd.readlink().as_posix()
+                    if target.startswith("socket:["):
+                        inodes.add(target[8:-1])
     out = []
     for table, family in (("/proc/net/tcp", socket.AF_INET), ("/proc/net/tcp6", socket.AF_INET6)):
         with contextlib.suppress(OSError):

@@ -164,10 +164,14 @@ class ReaderHost:
 
 def _reply_error(e: BaseException) -> tuple[Any, ...]:
     """A failed request's reply: the exception itself when it survives pickling, else its class name and text."""
-    import pickle
+    # Serialisable (what the pipe does) and rebuildable through its reduce protocol (what the parent's
+    # unpickling does: deepcopy calls the same constructor), checked without importing pickle here.
+    import copy
+    from multiprocessing.reduction import ForkingPickler
 
     try:
-        pickle.loads(pickle.dumps(e))
+        ForkingPickler.dumps(e)
+        copy.deepcopy(e)
         return ("failed", e)
     except Exception:
         return ("failed", DriverError(f"{type(e).__name__}: {e}"))
