@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TextIO, TypedDict
+from typing import TYPE_CHECKING, TypedDict
 
 if TYPE_CHECKING:
     from tasa_data.evaluation.demo_steps import DemoArtifacts
@@ -104,30 +104,13 @@ class DemoStepError(RuntimeError):
     """A demo command failed; the message says which and why."""
 
 
-class _ErrorLines:
-    """stderr as it was, remembering the commands' `prog: error: ...` lines (the why of a failure)."""
-
-    def __init__(self, target: TextIO) -> None:
-        self.target = target
-        self.error_lines: list[str] = []
-
-    def write(self, text: str) -> int:
-        self.target.write(text)
-        self.error_lines += [ln.strip() for ln in text.splitlines() if ": error:" in ln]
-        return len(text)
-
-    def __getattr__(self, name: str) -> Any:  # flush, fileno, isatty...: the real stream's
-        return getattr(self.target, name)
-
-
 def _run(prog: str, main: Callable[[list[str]], int], args: list[str]) -> None:
-    _say(f"$ {prog} {shlex.join(args)}")
-    tee = _ErrorLines(sys.stderr)
-    with contextlib.redirect_stderr(tee):
-        rc = main(args)
-    if rc:
-        why = tee.error_lines[-1] if tee.error_lines else "see the messages above"
-        raise DemoStepError(f"`{prog}` exited {rc}: {why}")
+    from tasa_data.evaluation.reproduce.commands import ReproduceError, run_command
+
+    try:
+        run_command(prog, main, args, out=_say)
+    except ReproduceError as e:
+        raise DemoStepError(str(e)) from None
 
 
 # ----- completion markers -----

@@ -12,13 +12,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import torch
 from torch import Tensor, nn
-
-if TYPE_CHECKING:
-    from tasa_data.policies.modeling_tasa_selftouch import SelftouchFCN  # noqa: F401
 
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -30,7 +27,7 @@ class _FCNLike(Protocol):
 
 
 class TableIFCN(nn.Module):
-    """The layers of `SelftouchFCN` (same module tree, same state_dict keys, same initialisation order) built
+    """The layers of `SelftouchFCN`, its base class (same module tree, state_dict keys, initialisation order), built
     without importing lerobot, so `tasa-train selftouch` reaches its first step before lerobot is loaded.
 
     Built after the same `torch.manual_seed` it draws the same initial weights as `TasaSelftouchPolicy` (tested);

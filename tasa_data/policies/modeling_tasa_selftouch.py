@@ -20,38 +20,15 @@ from tasa_data.policies.configuration_tasa_selftouch import (
     TACTILE_KEY,
     TasaSelftouchConfig,
 )
+from tasa_data.policies.fused_fcn import TableIFCN
 from tasa_data.policies.scaling import MinMaxScaler, from_unit, to_unit
 
 
-class SelftouchFCN(nn.Module):
-    """Linear + GELU layers, dropout after each encoder layer, a GELU on the output too (Table I)."""
+class SelftouchFCN(TableIFCN):
+    """Linear + GELU layers, dropout after each encoder layer, a GELU on the output too (Table I).
 
-    def __init__(
-        self, input_dim: int, output_dim: int, encoder_dims: list[int], decoder_dims: list[int], dropout: float
-    ):
-        super().__init__()
-        widths = [input_dim, *encoder_dims, *decoder_dims, output_dim]
-        layers: list[nn.Module] = []
-        for k in range(len(widths) - 1):
-            layers += [nn.Linear(widths[k], widths[k + 1]), nn.GELU()]
-            if k < len(encoder_dims):
-                layers.append(nn.Dropout(dropout))
-        self.net = nn.Sequential(*layers)
-
-    def linears(self) -> list[nn.Linear]:
-        return [m for m in self.net if isinstance(m, nn.Linear)]
-
-    def dropout_after(self) -> list[bool]:
-        """For each Linear, whether a dropout follows its GELU (used by the fused trainer)."""
-        mods = list(self.net)
-        flags = []
-        for i, m in enumerate(mods):
-            if isinstance(m, nn.Linear):
-                flags.append(i + 2 < len(mods) and isinstance(mods[i + 2], nn.Dropout))
-        return flags
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+    The layers are `TableIFCN`'s (built without lerobot, so tasa-train can start before lerobot loads).
+    """
 
 
 def paired_command(action: Tensor, pairing: str) -> Tensor:
