@@ -4,6 +4,7 @@ tasa-sim generate --root=data/sim_self_touch --task=self_touch --episodes=200
 tasa-sim generate --root=data/sim_pencil --task=pencil --episodes=250     # every condition in turn
 tasa-sim generate --root=data/p07 --task=pencil --condition.diameter=0.7 --condition.angle=-20 --episodes=10
 tasa-sim preview --task=coin --episodes=9                                  # success / contact figures only
+tasa-sim view --task=pencil --condition.diameter=0.7 --condition.angle=-20     # MuJoCo's viewer (needs a display)
 """
 
 from __future__ import annotations
@@ -64,6 +65,25 @@ class PreviewConfig:
     preset: str = "default"
     profile: str = "default"
     condition: dict = field(default_factory=dict)
+    log_level: str = "INFO"
+
+
+@dataclass
+class ViewConfig:
+    # Task of the catalogue: self_touch, pencil, coin, clip.
+    task: str = "self_touch"
+    # A fixed condition, e.g. --condition.diameter=0.7 --condition.angle=-20 (empty: the first training cell).
+    condition: dict = field(default_factory=dict)
+    # Seed of the episode shown (the same seed as `tasa-sim generate --seed` shows the same episode).
+    seed: int = 0
+    # Steps (dataset ticks at 10 Hz) to show; 0 uses the task's default (self-touch 400, object tasks 200).
+    steps: int = 0
+    # Playback speed against the wall clock (0.25 slows it down; 0 runs as fast as the host steps).
+    speed: float = 1.0
+    # Object tasks: DART noise on the executed command, as in generated demonstrations.
+    dart: bool = False
+    preset: str = "default"
+    profile: str = "default"
     log_level: str = "INFO"
 
 
@@ -137,6 +157,39 @@ def preview_main(cfg: PreviewConfig) -> int:
     return 0
 
 
+def view_main(cfg: ViewConfig) -> int:
+    from tasa_data.sim.generate import _self_touch_driver, expert_driver
+    from tasa_data.sim.viewer import NoDisplayError, display_problem, launch, run_view
+    from tasa_data.sim.world import World
+
+    if cfg.steps < 0 or cfg.speed < 0:
+        raise CliError("--steps must be >= 0 and --speed >= 0")
+    _check(cfg.task, cfg.condition, cfg.preset, cfg.profile)
+    problem = display_problem()
+    if problem:  # before building the world: say it at once
+        raise CliError(problem)
+    spec = get_task(cfg.task)
+    # Default: the task's first training cell (what the expert demonstrates).
+    cond = spec.validate(cfg.condition or next(c for c in spec.conditions() if spec.split(c) == "train"))
+    duration = (cfg.steps or spec.episode_steps) / 10.0
+    world = World(1, get_profile(cfg.profile), cfg.preset, seeds=[cfg.seed], task=cfg.task, conditions=[cond])
+    command = expert_driver(world, dart=cfg.dart) if world.has_objects else _self_touch_driver(world, duration)
+    try:
+        viewer = launch(world)
+    except NoDisplayError as e:
+        raise CliError(str(e)) from None
+    label = spec.condition_label(cond)
+    print(f"showing {cfg.task} {label} seed {cfg.seed} for {duration:.0f} s simulated; close the window to stop")
+    try:
+        shown = run_view(world, command, duration, viewer, speed=cfg.speed)
+    finally:
+        viewer.close()
+    outcome = world.success()
+    result = "" if outcome is None else f"; success: {bool(outcome[0])}"
+    print(f"{shown / world.preset.command_hz:.1f} s shown{result}")
+    return 0
+
+
 def _values(label: str) -> list[str]:
     return [kv.split("=", 1)[1] for kv in label.split()]
 
@@ -144,6 +197,7 @@ def _values(label: str) -> list[str]:
 COMMANDS: dict[str, Subcommand] = {
     "generate": (GenerateConfig, generate_main, "simulate episodes and write them as a LeRobot dataset"),
     "preview": (PreviewConfig, preview_main, "simulate a few episodes and print contact share / success"),
+    "view": (ViewConfig, view_main, "show one episode in MuJoCo's passive viewer (needs a display)"),
 }
 
 
