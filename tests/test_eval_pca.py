@@ -43,3 +43,21 @@ def test_standardize_drops_constant_columns_and_features_concatenate():
     q, T, s = np.ones((4, 2)), np.full((4, 3), 2.0), np.full((4, 3), 3.0)
     assert initial_features(q, T).tolist() == [1, 1, 2, 2, 2]
     assert initial_features(q, T, s).tolist() == [1, 1, 3, 3, 3, 2, 2, 2]
+
+
+def test_grip_statistics_tell_whether_s_hat_follows_the_trial_to_trial_grip():
+    from tasa_data.evaluation.grip_nuisance import grip_statistics
+
+    rng = np.random.default_rng(0)
+    labels = ["a"] * 50 + ["b"] * 50
+    cell = np.repeat([100.0, 200.0], 50)
+    grip = rng.normal(0.0, 10.0, 100)  # the trial's own grip, the same spread in both cells
+    tactile = np.stack([cell + grip, cell + grip], axis=1)
+    follows = np.stack([0.5 * grip, np.full(100, 3.0)], axis=1)  # tip 0: s_hat follows the grip; tip 1: constant
+    f = grip_statistics(tactile, follows, labels, ["index", "thumb"])
+    assert f["index"]["s_hat_tracks_grip_r"] == pytest.approx(1.0)
+    assert f["index"]["s_hat_within_std_ratio"] == pytest.approx(0.5)
+    assert np.isnan(f["thumb"]["s_hat_tracks_grip_r"]) and f["thumb"]["s_hat_within_std_ratio"] == 0.0
+    # Between-cell variance 2500 against about 100 within: the condition holds about 96 % of it.
+    assert 0.9 < f["index"]["condition_share"] < 0.99
+    assert f["index"]["grip_cv"] == pytest.approx(np.mean([10 / 100, 10 / 200]), rel=0.3)

@@ -38,6 +38,10 @@ def test_the_full_size_is_the_papers_protocol(tmp_path):
     names = [s.name for s in protocol(plan)]
     assert len(names) == len(set(names))  # one marker per step
     assert names[-1] == "evaluate/totals"
+    # Task by task after the FCN, the paper's main task first: each task's policies, then their evaluation.
+    first = names.index("evaluate/selftouch") + 1
+    assert names[first : first + 3] == ["train/pencil/rt_only", "train/pencil/rt_self", "train/pencil/rt_ext"]
+    assert names.index("evaluate/grip/pencil") < names.index("train/clip/rt_only")
 
 
 def test_bare_boolean_flags_are_switched_on():
@@ -91,6 +95,9 @@ def test_quick_reproduce_writes_the_report_and_resumes_after_a_failure(tmp_path,
     assert re.search(r"\| index_tip \| -?\d\.\d{3} \[", report) and re.search(r"\| thumb_tip \| -?\d\.\d{3} \[", report)
     assert re.search(r"\| pencil \| Case A \(RT\) \| 4 \| 2 \| -?\d\.\d{3} \|", report)
     assert re.search(r"\| pencil \| Case B \(RT \+ Self\) \| 4 \| 2 \| -?\d\.\d{3} \|", report)
+    # The grip-spread analysis of the RT+Self premise, at the first frame and over the first 2 s, per tip.
+    assert re.search(r"\| pencil \| first frame \| index \| 4 \| 2 \| \d\.\d{3} \|", report)
+    assert re.search(r"\| pencil \| first 2s \| thumb \| 4 \| 2 \| \d\.\d{3} \|", report)
     for figure in (
         "results/selftouch/selftouch.png",
         "results/tables/pencil/success_table.png",
@@ -107,3 +114,36 @@ def test_quick_reproduce_writes_the_report_and_resumes_after_a_failure(tmp_path,
     assert "ran 0 of" in (out / "report.md").read_text(encoding="utf-8")
     rc = eval_cli.main(["reproduce", f"--out={out}", "--size=demo"])
     assert rc == 2 and "holds a run of other sizes (quick)" in capsys.readouterr().err
+
+
+def test_a_step_that_runs_forces_the_later_steps_of_its_phase_and_the_later_phases_only(tmp_path):
+    from tasa_data.evaluation.reproduce.markers import Markers
+    from tasa_data.evaluation.reproduce.runner import StepRunner
+    from tasa_data.evaluation.reproduce.steps import Step
+
+    ran: list[str] = []
+
+    def step(name: str) -> Step:
+        out = tmp_path / name.replace("/", "_")
+
+        def run(plan) -> None:
+            ran.append(name)
+            out.write_text("done")
+
+        return Step(name, name, run, [out])
+
+    steps = [step(n) for n in ("train/a", "evaluate/a", "train/b", "evaluate/b")]
+    plan = plan_for("quick", tmp_path / "run")
+    markers = Markers(tmp_path / "markers", plan.sizes(), say=lambda _: None)
+    StepRunner(plan, markers).run(steps)
+    assert ran == ["train/a", "evaluate/a", "train/b", "evaluate/b"]
+
+    # Redoing an evaluation leaves the later training alone; redoing a training redoes every later step.
+    ran.clear()
+    markers.forget("evaluate/a")
+    StepRunner(plan, markers).run(steps)
+    assert ran == ["evaluate/a", "evaluate/b"]
+    ran.clear()
+    markers.forget("train/a")
+    StepRunner(plan, markers).run(steps)
+    assert ran == ["train/a", "evaluate/a", "train/b", "evaluate/b"]

@@ -114,7 +114,8 @@ def full_plan(out: Path) -> ReproducePlan:
         size="full",
         # 100 epochs reach r 0.965 / 0.961 on the 180 training episodes (docs/training.md); 300 do no better.
         selftouch_epochs=100,
-        tasks={"clip": every(), "coin": every(), "pencil": every()},
+        # The paper's main task first: a run cut short has its pencil table before the others.
+        tasks={"pencil": every(), "clip": every(), "coin": every()},
     )
 
 

@@ -21,7 +21,7 @@ from tasa_data.evaluation.reproduce.markers import Markers
 from tasa_data.evaluation.reproduce.plan import ReproducePlan
 from tasa_data.evaluation.reproduce.rollouts import variant_name
 from tasa_data.evaluation.reproduce.selftouch import selftouch_dir
-from tasa_data.evaluation.reproduce.separation import pca_dir
+from tasa_data.evaluation.reproduce.separation import nuisance_path, pca_dir
 from tasa_data.evaluation.reproduce.steps import Step
 from tasa_data.evaluation.reproduce.success import table_dir, totals_path
 from tasa_data.evaluation.reproduce.train import demo_outcomes
@@ -251,6 +251,35 @@ def pca_section(plan: ReproducePlan) -> list[str]:
     return [*lines, "", *figures]
 
 
+def grip_section(plan: ReproducePlan) -> list[str]:
+    lines = [
+        "## Grip spread and self-touch prediction",
+        "",
+        "The premise of RT + Self: the raw tactile mixes a grip force that varies between trials with the "
+        "object's touch, and s_hat follows the grip. Per tip, on the RT+Self trials: grip CV (within-cell std / "
+        "mean of the summed tactile, mean over cells), condition share (between-cell share of its variance), r "
+        "of summed s_hat with summed tactile within cells (cell means removed), and the within-cell std of s_hat "
+        "over that of the tactile.",
+        "",
+        "| task | frames | tip | trials | cells | grip CV | condition share | s_hat tracks grip r "
+        "| s_hat / tactile std |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for task in plan.tasks:
+        rep = _read(nuisance_path(plan, task))
+        if rep is None:
+            lines.append(f"| {task} | (not computed) | | | | | | | |")
+            continue
+        for when, r in rep.items():
+            for tip, f in r["tips"].items():
+                lines.append(
+                    f"| {task} | {when.replace('_', ' ')} | {tip} | {r['trials']} | {r['cells']} | "
+                    f"{f['grip_cv']:.3f} | {f['condition_share']:.2f} | {f['s_hat_tracks_grip_r']:.2f} | "
+                    f"{f['s_hat_within_std_ratio']:.2f} |"
+                )
+    return lines
+
+
 def write_report(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], info: RunInfo) -> Path:
     """report.md in plan.out (written atomically); returns its path."""
     parts = [
@@ -264,6 +293,7 @@ def write_report(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], i
         selftouch_section(plan),
         success_section(plan),
         pca_section(plan),
+        grip_section(plan),
     ]
     text = "\n\n".join("\n".join(p) for p in parts) + "\n"
     path = plan.path("report.md")

@@ -1,7 +1,8 @@
 """Runs the protocol's steps in order with progress, timing and resuming, then writes the report.
 
 Each step is skipped when its completion marker says it finished in a run of the same sizes and its outputs
-are still there. Once a step has run, every later step runs too (its inputs may have changed). A failed step
+are still there. Once a step has run, every later step of its phase and of the later phases runs too (its
+inputs may have changed; an evaluation that ran changes no training input). A failed step
 prints which step, why and the command that resumes; the steps that finished stay finished.
 """
 
@@ -23,20 +24,24 @@ MARKERS = ".reproduce"
 
 
 class StepRunner:
-    """The steps of one run: `markers` decides what is complete; `forced` once a step has run."""
+    """The steps of one run: `markers` decides what is complete; once a step has run, the later steps of its
+    phase and of the later phases are forced (`forced_from`: the first phase forced)."""
 
     def __init__(self, plan: ReproducePlan, markers: Markers, resume_hint: str = "") -> None:
         self.plan = plan
         self.markers = markers
         self.resume_hint = resume_hint
-        self.forced = False
+        self.forced_from: int | None = None
         self.ran: list[str] = []
         self.started = time.time()  # when this invocation began (the demo's report times the whole run)
+
+    def is_forced(self, step: Step) -> bool:
+        return self.forced_from is not None and PHASES.index(step.phase) >= self.forced_from
 
     def run(self, steps: Sequence[Step], label: str = "reproduce") -> None:
         total = len(steps)
         for i, step in enumerate(steps, start=1):
-            if self.forced and not self.markers.check_only:
+            if self.is_forced(step) and not self.markers.check_only:
                 self.markers.forget(step.name)
             head = f"[{label} {i}/{total}] {step.name}: {step.title}"
             if self.markers.complete(step.name, step.outputs):
@@ -49,7 +54,8 @@ class StepRunner:
             try:
                 with self.markers.part(step.name, step.outputs) as todo:
                     if todo:
-                        self.forced = True
+                        phase = PHASES.index(step.phase)
+                        self.forced_from = phase if self.forced_from is None else min(self.forced_from, phase)
                         step.run(self.plan)
             except Exception as e:
                 say(f"[{label} {i}/{total}] step {step.name!r} FAILED after {time.monotonic() - t0:.0f} s: {e}")

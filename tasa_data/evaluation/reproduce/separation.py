@@ -42,3 +42,28 @@ def task_pca(plan: ReproducePlan, task: str) -> None:
             f"  {task} {c['case']}: silhouette {c['silhouette_pca']:.3f} (PC1-2), {c['silhouette_full']:.3f} "
             f"(all dims), LDA CV accuracy {c['cv_accuracy']:.3f} over {c['n_points']} trials"
         )
+
+
+def nuisance_path(plan: ReproducePlan, task: str) -> Path:
+    return plan.path("results", "grip", f"{task}.json")
+
+
+def task_grip(plan: ReproducePlan, task: str) -> None:
+    """Whether the grip varies between trials and s_hat follows it (`grip_nuisance`), at frame 0 and over 2 s."""
+    from tasa_data.evaluation.grip_nuisance import grip_nuisance
+    from tasa_data.evaluation.policy_io import load_selftouch_predictor
+
+    predictor = load_selftouch_predictor(selftouch_ckpt(plan))
+    root = trials_for_pca(plan, task)
+    report = {"first_frame": grip_nuisance(root, predictor, frames=1), "first_2s": grip_nuisance(root, predictor, 20)}
+    path = nuisance_path(plan, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+    for when, rep in report.items():
+        for tip, f in rep["tips"].items():
+            say(
+                f"  {task} {when} {tip}: grip CV {f['grip_cv']:.3f}, condition share {f['condition_share']:.2f}, "
+                f"s_hat tracks grip r {f['s_hat_tracks_grip_r']:.2f}"
+            )
