@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import shlex
 import shutil
@@ -286,20 +285,14 @@ def resume_command(plan: DemoPlan, quick: bool, from_step: str | None = None) ->
 
 def _check_sizes(plan: DemoPlan) -> None:
     """An --out folder holds one run: refuse to mix a quick run with a full one (or other sizes)."""
-    path = plan.path(MARKERS, "plan.json")
-    if path.exists():
-        try:
-            before = json.loads(path.read_text(encoding="utf-8"))
-        except ValueError:
-            before = None
-        if before is not None and before != plan.sizes():
-            raise DemoStepError(
-                f"{plan.out} holds a demo run of other sizes ({before.get('protocol', 'older')}): "
-                "add --fresh to start over there, or choose another --out"
-            )
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(plan.sizes()) + "\n", encoding="utf-8")
+    from tasa_data.evaluation.reproduce.markers import claim_folder
+
+    before = claim_folder(plan.path(MARKERS, "plan.json"), plan.sizes())
+    if before is not None:
+        raise DemoStepError(
+            f"{plan.out} holds a demo run of other sizes ({before.get('protocol', 'older')}): "
+            "add --fresh to start over there, or choose another --out"
+        )
 
 
 def run(plan: DemoPlan, from_step: str | None = None, quick: bool | None = None) -> DemoPlan:

@@ -16,6 +16,20 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
+def claim_folder(path: Path, sizes: dict) -> dict | None:
+    """Make `path` (a run's plan.json) record `sizes`: None when it did or now does, else the other sizes it
+    holds (an output folder holds one run; mixing sizes there would make the markers redo everything)."""
+    if path.exists():
+        try:
+            before = json.loads(path.read_text(encoding="utf-8"))
+        except ValueError:
+            before = None  # unreadable: taken as this run's (its markers are checked one by one anyway)
+        return before if before is not None and before != sizes else None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(sizes) + "\n", encoding="utf-8")
+    return None
+
+
 class IncompletePartError(RuntimeError):
     """A part that had to be complete already (check-only mode) is not."""
 

@@ -8,7 +8,6 @@ prints which step, why and the command that resumes; the steps that finished sta
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -16,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from tasa_data.evaluation.reproduce.commands import ReproduceError, say
-from tasa_data.evaluation.reproduce.markers import IncompletePartError, Markers
+from tasa_data.evaluation.reproduce.markers import IncompletePartError, Markers, claim_folder
 from tasa_data.evaluation.reproduce.plan import ReproducePlan
 from tasa_data.evaluation.reproduce.steps import PHASES, Step, protocol
 
@@ -71,20 +70,12 @@ class StepRunner:
 
 def check_sizes(plan: ReproducePlan, folder: Path) -> None:
     """An output folder holds one run: refuse to mix sizes there (the markers would redo everything)."""
-    path = folder / "plan.json"
-    if path.exists():
-        try:
-            before = json.loads(path.read_text(encoding="utf-8"))
-        except ValueError:
-            before = None
-        if before is not None and before != plan.sizes():
-            raise ReproduceError(
-                f"{plan.out} holds a run of other sizes ({before.get('size', '?')}): add --fresh to start over "
-                "there, or choose another --out"
-            )
-        return
-    folder.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(plan.sizes()) + "\n", encoding="utf-8")
+    before = claim_folder(folder / "plan.json", plan.sizes())
+    if before is not None:
+        raise ReproduceError(
+            f"{plan.out} holds a run of other sizes ({before.get('size', '?')}): add --fresh to start over "
+            "there, or choose another --out"
+        )
 
 
 def redo_from(plan: ReproducePlan, markers: Markers, phase: str) -> None:
