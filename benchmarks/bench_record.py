@@ -1,7 +1,9 @@
 """Recording benchmark: the 10 Hz clock and the samples it takes, each judged against the host's own floor.
 
 Records back-to-back episodes through the real session, writer thread included, in four passes:
-- `sim`: the simulated rig (the world and the simulated devices);
+- `sim`: the simulated rig (the world and the simulated devices, in their sim-world process with `--readers process`,
+  as threads of the recorder with `--readers thread`);
+- `sim+busy`: the simulated rig with two busy processes beside it;
 - `fake`: the wire-level fakes without the world (closer to a real rig);
 - `fake+hog`: the fake rig while a thread of the recorder holds the GIL for tens of ms five times a second;
 - `fake+busy`: the fake rig with two busy processes (`python3 -c "while True: pass"`) beside it.
@@ -41,7 +43,7 @@ from _common import HostFloor, parse_args, report
 FPS = 10
 # Where the 10 Hz clock runs and how long it spins before each deadline, alternated episode by episode.
 CLOCKS = {"process": ("process", 0.002), "process-10ms": ("process", 0.010), "thread": ("thread", 0.002)}
-PASSES = ("sim", "fake", "fake+hog", "fake+busy")
+PASSES = ("sim", "sim+busy", "fake", "fake+hog", "fake+busy")
 BUSY = "while True: pass"
 READERS = ("process", "thread")
 
@@ -109,7 +111,7 @@ def _record_pass(
     from tasa_data.recorders.session import RecordingSession, SessionSettings
     from tasa_data.recorders.sync import relative_sleep_run
 
-    backend = "sim" if tag == "sim" else "fake"
+    backend = "sim" if tag.startswith("sim") else "fake"
     frames = int(episode_s * FPS)
     n_episodes = max(int(total_s // episode_s), len(clocks))
     task = get_task("self_touch")
@@ -119,7 +121,7 @@ def _record_pass(
     statuses: list[str] = []
     degraded = 0
     rel = None
-    load = GilHog() if tag == "fake+hog" else busy_processes(2) if tag == "fake+busy" else contextlib.nullcontext()
+    load = GilHog() if tag == "fake+hog" else busy_processes(2) if tag.endswith("+busy") else contextlib.nullcontext()
     with tempfile.TemporaryDirectory() as tmp:
         # Open the writer first, as tasa-record does: its imports (torch, datasets) hold the GIL for a while.
         writer = DatasetWriter(Path(tmp) / "bench", task.name, fps=FPS, rig=backend).open()
@@ -138,6 +140,7 @@ def _record_pass(
         fifo: list[bool] = []
         with load as hog, floor, AsyncEpisodeWriter(writer) as aw:
             wall0, cpu0 = time.monotonic(), _cpu_s()
+            hand0 = _hand_sets(rig)
             session = RecordingSession(rig, aw, task, {}, settings, control)
             orig_record = session.record_episode
 
@@ -164,6 +167,7 @@ def _record_pass(
 
             session.record_episode = record_episode  # type: ignore[method-assign]
             session.run()
+            hand1 = _hand_sets(rig)
             aw.flush()
             wall, cpu = time.monotonic() - wall0, _cpu_s() - cpu0
         if compare_s:
@@ -187,7 +191,19 @@ def _record_pass(
         "floor": floor.result(),
         "rel": rel,
         "hog_ms": list(hog.held_ms) if isinstance(hog, GilHog) else [],
+        "hand_hz": None if hand0 is None or hand1 is None else (hand1[0] - hand0[0]) / max(hand1[1] - hand0[1], 1e-9),
     }
+
+
+def _hand_sets(rig) -> tuple[int, float] | None:
+    """(position sets the simulated hand has sent, monotonic s) on the sim rig, wherever its world runs; else None."""
+    sim = rig.sim
+    if sim is None:
+        return None
+    st = sim.stats()  # the sim-world process's stats carry the hand's stream figures
+    if "pose_sets_sent" not in st:
+        st = sim.allegro.stream_stats()  # the world's threads in this process
+    return int(st["pose_sets_sent"]), time.monotonic()
 
 
 def _p99(a: np.ndarray) -> float:
@@ -217,6 +233,8 @@ def _pass_figures(p: dict) -> list[tuple]:
             period = p["periods"].get(stream)
             goal = f"period {period:.1f} ms, goal <= {period + 2:.1f} ms" if period else ""
             figures.append((f"[{tag}/{clock}] {stream} age p99", _p99(ages), "ms", goal))
+    if p.get("hand_hz") is not None:
+        figures.append((f"[{tag}] simulated hand stream", p["hand_hz"], "Hz", "nominal 333 Hz, goal >= 300"))
     if p["hog_ms"]:
         h = p["hog_ms"]
         figures.append((f"[{tag}] GIL held by the hog, median", float(np.median(h)), "ms", f"{len(h)} times"))
@@ -277,8 +295,8 @@ def main() -> int:
             file=sys.stderr,
         )
         return 2
-    if "sim" in tags and simrig_class() is None:
-        tags.remove("sim")
+    if simrig_class() is None:
+        tags = [t for t in tags if not t.startswith("sim")]
     print(
         f"bench_record: passes {tags}, {pass_s:g} s each, {episode_s:g} s episodes, clocks {clocks}, readers {readers}",
         flush=True,

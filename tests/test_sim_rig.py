@@ -83,3 +83,164 @@ def test_rig_rejects_unknown_conditions():
 
     with pytest.raises(UnknownConditionError):
         SimRig(task="pencil", condition={"diameter": 0.8, "angle": 0})
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the simulated rig in a sim-world process of its own (tasa_data/sim/host.py)
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (a zombie nobody reaped counts as exited)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.e2e
+def test_the_sim_process_serves_the_drivers_and_the_ground_truth_across_the_boundary():
+    import os
+
+    from tasa_data.drivers.allegro.process import make_allegro_hand
+    from tasa_data.drivers.board import SampleBoard
+    from tasa_data.drivers.xela.driver import XelaStream
+    from tasa_data.sim.host import SimRigProcess
+
+    with SimRigProcess(seed=3) as rig:
+        pid = rig.pid
+        assert pid is not None and pid != os.getpid() and not _gone(pid)
+        assert rig.error() is None and rig.calibration is not None and len(rig.leader_ids) == P.n_joints
+        # The leader's counts: in shared memory, renewed by the operator in the sim-world process.
+        desc, slot = rig.leader_counts_board()
+        counts = SampleBoard.attach(desc)
+        try:
+            first = counts.read(slot)
+            assert first is not None and first[0].shape == (P.n_joints,)
+            moved = _wait(lambda: (c := counts.read(slot)) is not None and np.any(c[0] != first[0]))
+            assert moved
+        finally:
+            counts.close()
+        # The real drivers reach the simulated hand over its CAN link and the fake XELA server over loopback.
+        cfg = rig.allegro_config()
+        assert cfg.simulated and cfg.bus_kwargs["peer"]
+        with make_allegro_hand(cfg) as hand, XelaStream(rig.xela_config()) as xela:
+            st = _wait(hand.state)
+            assert np.all(np.isfinite(st.q))
+            sample = _wait(xela.latest)
+            assert sample.values.shape == P.tactile_shape
+            assert rig.allegro.streaming is True  # the fake, reached in its process
+        # The ground truth crosses the boundary whole, and ground_truth_at picks the entry current at a past time.
+        gt = rig.ground_truth()
+        assert gt["self_force"].shape == (P.n_tactile,) and gt["contact"].shape == (P.n_tips,)
+        t_mid = gt["timestamp_ns"]
+        _wait(lambda: rig.ground_truth()["timestamp_ns"] > t_mid)
+        at = rig.ground_truth_at(t_mid)
+        assert at is not None and at["timestamp_ns"] == t_mid
+        np.testing.assert_array_equal(at["self_force"], gt["self_force"])
+        assert rig.ground_truth_at(t_mid - 60 * 10**9) is None  # older than the history kept
+        assert rig.success() is None
+        rig.reset_episode(seed=9)
+        assert rig.seed == 9
+        assert rig.ground_truth_at(t_mid) is None  # a new world's history: nothing from before the reset
+        st = rig.stats()
+        assert st["sim_s"] > 0 and st["pose_sets_sent"] > 0
+        with pytest.raises(Exception, match="leader_counts_board"):
+            rig.leader_serial()
+    _wait(lambda: _gone(pid), timeout=10.0)  # stop() ends the process
+    assert rig.error() is None  # a stop is not a failure
+
+
+def test_a_bad_condition_fails_before_a_sim_process_starts():
+    from tasa_data.datasets.tasks import UnknownConditionError
+    from tasa_data.sim.host import SimRigProcess
+
+    with pytest.raises(UnknownConditionError):
+        SimRigProcess(task="pencil", condition={"diameter": 0.8, "angle": 0})
+
+
+_ORPHAN = """
+import os
+from tasa_data.sim.host import SimRigProcess
+rig = SimRigProcess(seed=1).start()
+print(rig.pid, flush=True)
+os.kill(os.getpid(), 9)  # the recorder dies without a word to its simulated rig
+"""
+
+
+@pytest.mark.e2e
+def test_an_orphaned_sim_process_exits():
+    import signal
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _ORPHAN], capture_output=True, text=True, timeout=120)
+    assert out.returncode == -signal.SIGKILL, out.stderr
+    pid = int(out.stdout.split()[0])
+    _wait(lambda: _gone(pid), timeout=10.0)
+
+
+@pytest.mark.e2e
+def test_a_killed_sim_process_faults_the_episode_naming_the_simulated_rig(tmp_path, host_floor):
+    import os
+    import signal
+    import threading
+
+    from conftest import open_gate
+
+    from tasa_data.datasets.tasks import get_task
+    from tasa_data.datasets.writer import AsyncEpisodeWriter, DatasetWriter
+    from tasa_data.recorders.control import HeadlessControl
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
+    from tasa_data.recorders.session import RecordingSession, SessionSettings
+    from tasa_data.sim.host import SimRigProcess
+
+    rig = Rig(RigConfig().with_backend("sim"), task="self_touch").connect()
+    try:
+        assert isinstance(rig.sim, SimRigProcess)  # the default: the world out of the recorder's process
+        pid = rig.sim.pid
+        assert pid is not None
+        settings = SessionSettings(
+            episodes=1, episode_frames=200, baseline_s=0.2, fault_after_s=0.3, max_faults=1, quality=open_gate()
+        )
+        control = HeadlessControl(printer=lambda m: None)
+        with AsyncEpisodeWriter(DatasetWriter(tmp_path / "ds", "self_touch", rig="sim")) as aw:
+            session = RecordingSession(rig, aw, get_task("self_touch"), {}, settings, control)
+
+            def kill_at_tick_3() -> None:
+                end = time.monotonic() + 30
+                while time.monotonic() < end:
+                    sync = session._sync
+                    if sync is not None and sync.stats.ticks >= 3:
+                        os.kill(pid, signal.SIGKILL)
+                        return
+                    time.sleep(0.01)
+
+            killer = threading.Thread(target=kill_at_tick_3, daemon=True)
+            killer.start()
+            results = session.run()
+            killer.join(5)
+            assert aw.flush(60)
+        reason = results[0].reason or ""
+        if "sim-world" not in reason:  # another stream's timing fault came first
+            host_floor.excuse("the killed sim-world process was not what stopped the episode", reason)
+        assert [r.status for r in results] == ["faulted"] and 3 <= results[0].frames < 200
+        assert "sim-world process" in reason and "simulated rig" in reason and "killed by signal 9" in reason, reason
+        assert "cable" not in reason
+        assert any("sim-world" in m and "not saved" in m for m in control.messages)
+        assert _gone(pid)
+    finally:
+        rig.disconnect()
+
+
+def test_the_in_process_simulated_rig_stays_available():
+    from tasa_data.recorders.rig import Rig
+    from tasa_data.recorders.rig_config import RigConfig
+
+    cfg = RigConfig().with_backend("sim")
+    cfg.reader_isolation = "thread"
+    with Rig(cfg, task="self_touch") as rig:
+        assert type(rig.sim) is SimRig  # the world's threads in this process (debugging)
+        assert rig.sim.ground_truth()["self_force"].shape == (P.n_tactile,)

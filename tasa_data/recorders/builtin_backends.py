@@ -8,8 +8,11 @@ deterministic fake for `fake` and `sim`. `BUILTIN_BACKENDS` is the table the reg
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
+import time
+from typing import Any
 
 from tasa_data.drivers.allegro.driver import AllegroConfig
 from tasa_data.drivers.dynamixel.driver import DynamixelLeaderConfig
@@ -160,6 +163,38 @@ def _xela_fake(ctx: RigContext, cfg: XelaConfig):
 
 
 # ----- sim: the simulated world hands out the driver configs and seams -----
+# With reader_isolation "process" the world and its devices run in a sim-world process (tasa_data/sim/host.py); each
+# simulated device's error() then reports that process's death first, so the fault names it.
+def watch_simulator(device: Any, sim: Any) -> Any:
+    """Make `device.error()` report the simulated rig's failure first (its process died, its world stopped): the
+    recorder's fault then names the sim-world process, not a cable, a server or a serial port. Returns `device`."""
+    sim_error = getattr(sim, "error", None)
+    if not callable(sim_error):
+        return device
+    own = device.error
+    waited: list[bool] = []
+
+    def error() -> BaseException | None:
+        e = sim_error()
+        if e is not None:
+            return e
+        mine = own()
+        if mine is not None and not waited:
+            # The device may notice a dead world first (its link closed): give the exit a moment to be seen, once.
+            waited.append(True)
+            deadline = time.monotonic() + 0.2
+            while time.monotonic() < deadline:
+                e = sim_error()
+                if e is not None:
+                    return e
+                time.sleep(0.02)
+        return mine
+
+    with contextlib.suppress(AttributeError):
+        setattr(device, "error", error)  # noqa: B010 (an instance attribute over the method)
+    return device
+
+
 def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
     from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
@@ -184,32 +219,34 @@ def _leader_sim(ctx: RigContext, cfg: DynamixelLeaderConfig):
         use = getattr(sim, "use_leader_chain", None)
         if callable(use):
             use(ctx.fakes["leader"])  # the sim's fault knobs reach the chain the reader reads
-        return remote
+        return watch_simulator(remote, sim)
     leader = DynamixelLeader(sim.leader_config(), serial=sim.leader_serial(), profile=ctx.profile)
     cal = getattr(sim, "leader_calibration", None)
     if leader.calibration is None and cal is not None:
         leader.set_calibration(cal() if callable(cal) else cal)
-    return leader
+    return watch_simulator(leader, sim)
 
 
 def _allegro_sim(ctx: RigContext, cfg: AllegroConfig):
     from tasa_data.drivers.allegro.process import make_allegro_hand
 
-    sim_cfg = ctx.get_sim().allegro_config()
+    sim = ctx.get_sim()
+    sim_cfg = sim.allegro_config()
     # The simulated hand is a Python thread too: 1 s, or wider where the rig config asks for it.
     sim_cfg.watchdog_s = max(cfg.watchdog_s, sim_cfg.watchdog_s, FAKE_ALLEGRO_WATCHDOG_S)
     sim_cfg.simulated = True
-    return make_allegro_hand(sim_cfg, profile=ctx.profile)
+    return watch_simulator(make_allegro_hand(sim_cfg, profile=ctx.profile), sim)
 
 
 def _xela_sim(ctx: RigContext, cfg: XelaConfig):
     from tasa_data.drivers.xela.driver import XelaStream
 
+    sim = ctx.get_sim()
     if _readers_apart(ctx):
         from tasa_data.drivers.xela.process import XelaStreamProcess
 
-        return XelaStreamProcess(ctx.get_sim().xela_config(), profile=ctx.profile)
-    return XelaStream(ctx.get_sim().xela_config(), profile=ctx.profile)
+        return watch_simulator(XelaStreamProcess(sim.xela_config(), profile=ctx.profile), sim)
+    return watch_simulator(XelaStream(sim.xela_config(), profile=ctx.profile), sim)
 
 
 # ----- camera: lerobot's OpenCV camera, or the deterministic fake for both fake and sim rigs -----

@@ -25,7 +25,7 @@ class RigContext:
     sim: Any = None  # the SimRig, when a device uses the sim backend
     fakes: dict[str, Any] = field(default_factory=dict)
     # RigConfig.reader_isolation: "process" puts the leader and XELA readers (and their fakes) in processes of
-    # their own.
+    # their own, and the simulated world with its devices in a sim-world process; "thread" keeps them all here.
     reader_isolation: str = "process"
     cleanup: list[Callable[[], None]] = field(default_factory=list)
 
@@ -37,9 +37,20 @@ class RigContext:
                 raise RigError(
                     "the sim backend needs tasa_data.sim.rig.SimRig, which is not importable: use --rig fake"
                 )
-            sim = SimRig(
-                task=self.task, condition=self.condition, preset=self.preset, seed=self.seed, profile=self.profile
-            )
+            sim: Any
+            kwargs: dict[str, Any] = {
+                "task": self.task,
+                "condition": self.condition,
+                "preset": self.preset,
+                "seed": self.seed,
+            }
+            if self.reader_isolation == "process":
+                # The world and its simulated devices in a sim-world process of their own (tasa_data/sim/host.py).
+                from tasa_data.sim.host import SimRigProcess
+
+                sim = SimRigProcess(**kwargs, profile=self.profile)
+            else:  # "thread": the world's threads in this process, as before (debugging)
+                sim = SimRig(**kwargs, profile=self.profile)
             sim.start()
             self.sim = sim
             self.cleanup.append(sim.stop)

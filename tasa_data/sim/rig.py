@@ -18,7 +18,13 @@ which reads the world's state and moves the leader.
 
 Threads (owned and stopped by the rig): `sim-world` reads the taxels and the ground truth at the tactile
 rate (and runs the object expert), `sim-operator` keeps the self-touch plan ahead of real time; the fakes
-run their own, and the hand's thread steps the world.
+run their own, and the hand's thread steps the world. A thread that dies is kept for `error()`.
+
+Where it runs: `tasa-record --rig sim` does not build this class in the recorder's process (whose GIL every
+recorder thread shares: there the simulated hand streamed far below its 333 Hz). `tasa_data.sim.host.SimRigProcess`
+runs it in a `sim-world` process of its own, at SCHED_FIFO where permitted, the leader's counts served into a board
+made by the recorder (`serve_leader_counts`). `--devices.reader_isolation thread` and the LeRobot plugins
+(`lerobot_devices/shared_sim.py`) keep it in the caller's process.
 """
 
 from __future__ import annotations
@@ -92,6 +98,8 @@ class SimRig:
         self._cpu_s = 0.0  # CPU time the world took (stepping and readout), for stats()
         self._sim_s = 0.0  # simulated time since start / the last reset
         self._counts_board: Any = None  # the leader's counts in shared memory (leader_counts_board())
+        self._counts_slot = _LEADER_COUNTS_SLOT
+        self._error: BaseException | None = None  # what stopped one of the rig's threads (error())
         self._build_world(self.seed)
         self._build_fakes()
 
@@ -218,7 +226,7 @@ class SimRig:
         board, period = self._counts_board, 1.0 / _LEADER_COUNTS_HZ
         while not self._stop.is_set():
             counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
-            board.publish(_LEADER_COUNTS_SLOT, counts, time.monotonic_ns())
+            board.publish(self._counts_slot, counts, time.monotonic_ns())
             self._stop.wait(period)
 
     def leader_counts_board(self) -> tuple[dict[str, Any], str]:
@@ -233,7 +241,7 @@ class SimRig:
             self._counts_board = board
             if self._started:
                 self._start_thread("sim-leader", self._leader_counts_loop)
-        return self._counts_board.describe(), _LEADER_COUNTS_SLOT
+        return self._counts_board.describe(), self._counts_slot
 
     def use_leader_chain(self, chain: Any) -> None:
         """The chain the recorder's leader actually reads, when it is not `self.chain` (the leader's reader process
@@ -241,8 +249,31 @@ class SimRig:
         `leader_serial()` keeps the in-process chain."""
         self.chain = chain
 
+    def serve_leader_counts(self, board: Any, slot: str = _LEADER_COUNTS_SLOT) -> None:
+        """Renew the leader's counts in `board`'s int64 `slot` (one per servo id) at 500 Hz from the operator: a
+        board made elsewhere (the sim-world process gets the recorder's by fd, `tasa_data.sim.host`), which this rig
+        then owns and closes at stop()."""
+        board.spec(slot)  # raises for a slot the board does not have
+        self._counts_slot = slot
+        board.publish(slot, np.asarray(self._leader_counts(time.monotonic())), time.monotonic_ns())
+        self._counts_board = board
+        if self._started:
+            self._start_thread("sim-leader", self._leader_counts_loop)
+
+    def error(self) -> BaseException | None:
+        """The exception that stopped one of the rig's threads (the world, the operator, the leader counts), else
+        None: the simulated devices then no longer follow the world."""
+        return self._error
+
     def _start_thread(self, name: str, fn) -> None:
-        th = threading.Thread(target=fn, name=name, daemon=True)
+        def run() -> None:
+            try:
+                fn()
+            except BaseException as e:  # kept for error(): a dead world thread must not go unnoticed
+                log.exception("simulated rig thread %s failed", name)
+                self._error = e
+
+        th = threading.Thread(target=run, name=name, daemon=True)
         th.start()
         self._threads.append(th)
 
