@@ -126,3 +126,15 @@ def test_info_lists_the_sample_ages_of_each_recorded_episode(tmp_path):
         "episode    1: follower 287.0 (62 %) leader 14.0 (5 %) tactile 9.0 (0 %)  DEGRADED",
     ]
     assert "1 degraded episodes kept" in text
+
+
+def test_a_stale_stream_on_a_simulated_rig_is_said_to_be_the_simulation_falling_behind():
+    from tasa_data.recorders.session import fault_advice
+
+    stale = "follower stream stale for 0.55 s (last sample 600 ms old, bound 50 ms)"
+    for kind in ("sim", "fake"):
+        advice = fault_advice(stale, kind)
+        assert "simulated device fell behind" in advice and "load average" in advice and "no cable" in advice
+    assert "check the device" in fault_advice(stale, "real")
+    # A device's own failure on a simulated rig is not blamed on the host.
+    assert "check the device" in fault_advice("follower stream failed: the sim-world process died", "sim")

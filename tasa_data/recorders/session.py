@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,6 +41,18 @@ _NO_SHARED_STREAMS = (
     "(allegro pd_isolation 'process', or 'auto' on a CAN bus other processes reach) and drivers with sample "
     "listeners; use tick_isolation 'auto' or 'thread'"
 )
+
+
+def fault_advice(fault: str, rig_kind: str) -> str:
+    """What to check after a faulted episode: the device on a real rig; on a simulated or fake rig a stale stream
+    means the simulated device fell behind (the host starved it), never a cable."""
+    if rig_kind in ("sim", "fake") and "stale" in fault:
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        return (
+            f"The hand holds its pose. The {rig_kind} rig's simulated device fell behind (load average {load:.1f} on "
+            f"{os.cpu_count()} cores): give it CPU (close other work) and start again; no cable is involved"
+        )
+    return "The hand holds its pose; check the device, then start again"
 
 
 @dataclass
@@ -251,7 +264,8 @@ class RecordingSession:
             self.control.notify(
                 f"episode {saved_so_far + 1} stopped after {buf.length} frames: {sync.fault}; "
                 + ("kept, marked as faulted" if keep else "not saved")
-                + ". The hand holds its pose; check the device, then start again"
+                + ". "
+                + fault_advice(sync.fault, getattr(self.rig, "kind", "real"))
             )
             if keep:
                 fut = self._submit(buf, baseline, stats, attempt, outcome="failure", fault=sync.fault)
