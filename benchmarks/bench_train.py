@@ -3,6 +3,8 @@
 Side by side in one run, alternating, ratios of medians (the machine is shared and noisy: only ratios count):
 - phase 1: tasa-train selftouch's samples/s vs the plain loop below (standard nn.Module FCN of Table I,
   torch.optim.Adam, MSE, batch 100, the frames as tensors in memory, no DataLoader); goal >= 3x on CPU;
+  on CPU also tasa-train --compile=true (--compile-steps per call; its one-off build is timed apart, and the
+  kernels go to a cache private to this process unless TORCHINDUCTOR_CACHE_DIR is set);
 - tasa-train start-up: process launch to the first training step (imports, dataset load, build); goal <= 5 s
   on a quiet machine;
 - phase 2: seconds per epoch of rt_self (closed-loop predicted self-touch) vs rt_only; goal <= 2x;
@@ -69,8 +71,10 @@ def plain_loop_rate(X, Y, epochs: int, batch: int = 100, seed: int = 0) -> float
     return done / (time.perf_counter() - t0)
 
 
-def tasa_train_run(root: Path, out: Path, epochs: int, device: str) -> dict:
-    """tasa-train selftouch in this process (its own samples/s over its training loop)."""
+def tasa_train_run(
+    root: Path, out: Path, epochs: int, device: str, compile: bool = False, steps_per_call: int = 25
+) -> dict:
+    """tasa-train selftouch in this process (its own samples/s over its training loop, compile time excluded)."""
     from tasa_data.policies.configuration_tasa_selftouch import TasaSelftouchConfig
     from tasa_data.policies.training import RunOptions, train_selftouch
 
@@ -84,6 +88,8 @@ def tasa_train_run(root: Path, out: Path, epochs: int, device: str) -> dict:
         progress=False,
         threads=1,
         val_split=None,
+        compile=compile,
+        steps_per_call=steps_per_call,
     )
     return train_selftouch(opts, TasaSelftouchConfig(device="cpu", push_to_hub=False))
 
@@ -102,7 +108,12 @@ def startup_seconds(root: Path, out: Path, device: str) -> dict:
         print(proc.stderr[-2000:])
         raise RuntimeError("tasa-train selftouch failed")
     m = json.loads((out / "metrics.json").read_text())
-    return {"first_step_s": m["first_step_at"] - t0, "load_s": m["dataset_load_s"], "total_s": total}
+    return {
+        "first_step_s": m["first_step_at"] - t0,
+        "first_step_cpu_s": m["first_step_cpu_s"],
+        "load_s": m["dataset_load_s"],
+        "total_s": total,
+    }
 
 
 def import_seconds(modules: str) -> tuple[float, bool]:
@@ -187,6 +198,12 @@ def main() -> int:
         ap.add_argument("--episodes", type=int, default=0, help="generated episodes (default 12; quick 6)")
         ap.add_argument("--length", type=int, default=0, help="frames per episode (default 200; quick 100)")
         ap.add_argument("--epochs", type=int, default=0, help="epochs per timed run (default 10; quick 3)")
+        ap.add_argument(
+            "--compile-steps",
+            type=int,
+            default=8,
+            help="also time tasa-train --compile=true with this --steps_per_call (0: skip; CPU only)",
+        )
 
     args = parse_args(__doc__.splitlines()[0], extra)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -223,16 +240,26 @@ def main() -> int:
         X, Y = selftouch_tensors(arrays, stats, "prev", "state", torch.device(device))
         frames = arrays.num_frames
 
-        plain, tasa, ratios = [], [], []
-        for r in range(reps):  # alternating: plain loop, tasa-train, plain loop, ...
+        ck = args.compile_steps if device == "cpu" else 0
+        compile_s = compiled_ok = None
+        if ck:  # the first compiled run builds the kernels (kept out of its samples/s); later runs reuse them
+            m = tasa_train_run(root, work / "compile", 1, device, compile=True, steps_per_call=ck)
+            compile_s, compiled_ok = m["compile_s"], m["compiled"]
+            print(f"  compile ({ck} steps per call): {compile_s:.1f} s, compiled: {compiled_ok}", flush=True)
+        plain, tasa, ratios, comp, comp_ratios = [], [], [], [], []
+        for r in range(reps):  # alternating: plain loop, tasa-train, tasa-train --compile, plain loop, ...
             p = plain_loop_rate(X, Y, epochs)
             t = tasa_train_run(root, work / f"tasa{r}", epochs, device)["samples_per_s"]
             plain.append(p)
             tasa.append(t)
             ratios.append(t / p)
-            print(
-                f"  round {r}: plain loop {p:,.0f} samples/s, tasa-train {t:,.0f} samples/s ({t / p:.2f}x)", flush=True
-            )
+            line = f"  round {r}: plain loop {p:,.0f} samples/s, tasa-train {t:,.0f} samples/s ({t / p:.2f}x)"
+            if ck:
+                c = tasa_train_run(root, work / f"comp{r}", epochs, device, True, ck)["samples_per_s"]
+                comp.append(c)
+                comp_ratios.append(c / p)
+                line += f", tasa-train --compile {c:,.0f} samples/s ({c / p:.2f}x)"
+            print(line, flush=True)
         starts = [startup_seconds(root, work / f"start{r}", device) for r in range(reps)]
         imports = [(import_seconds(FIRST_STEP_IMPORTS), import_seconds(OLD_FIRST_STEP_IMPORTS)) for _ in range(reps)]
         imp = statistics.median(new[0] for new, _ in imports)
@@ -258,8 +285,20 @@ def main() -> int:
         (f"plain eager loop ({device}, median)", statistics.median(plain), "samples/s", ""),
         (f"tasa-train selftouch ({device}, median)", best, "samples/s", ""),
         ("tasa-train / plain loop (median of ratios)", statistics.median(ratios), "x", "goal >= 3x on CPU"),
+    ]  # fmt: skip
+    if ck:
+        figures += [
+            (f"tasa-train --compile=true --steps_per_call={ck} ({device}, median)", statistics.median(comp),
+             "samples/s", "compiled" if compiled_ok else "compile FAILED: eager fallback"),
+            ("tasa-train --compile / plain loop (median of ratios)", statistics.median(comp_ratios), "x",
+             "goal >= 3x on CPU"),
+            ("  its compile time (first call, one process)", compile_s or 0.0, "s", "not in samples/s"),
+        ]  # fmt: skip
+    figures += [
         ("tasa-train start-up: launch to first step", statistics.median(s["first_step_s"] for s in starts), "s",
          "goal <= 5 s quiet"),
+        ("  its CPU seconds (the process's own: ~ a quiet machine's wall time)",
+         statistics.median(s["first_step_cpu_s"] for s in starts), "s", "goal <= 5 s"),
         ("  of which imports (fresh interpreter)", imp, "s", "lerobot imported: " + ("yes" if lerobot_first else "no")),
         ("  imports with lerobot's policy modules (before)", imp_old, "s", "same run, alternating"),
         ("tasa-train run of 1 epoch: launch to exit", statistics.median(s["total_s"] for s in starts), "s",

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 import torch
@@ -71,3 +74,62 @@ print("RESULT", rc, seen[0], "lerobot" in sys.modules)
     assert m["epochs"] == 3 and m["first_step_at"] is not None
     policy = TasaSelftouchPolicy.from_pretrained(out / "pretrained_model")
     assert sum(p.numel() for p in policy.parameters()) == 29_884
+
+
+def _trainer_and_batches(seed: int = 0):
+    from tasa_data.policies.fused_fcn import FusedFCNTrainer
+
+    torch.manual_seed(seed)
+    fcn = TableIFCN(16, 188, [64, 128], [64], 0.2)
+    X, Y = torch.rand(300, 16) * 2 - 1, torch.rand(300, 188)
+    idx = torch.randint(0, 300, (4, 50))
+    return FusedFCNTrainer(fcn, torch.full((188,), 1 / 188), dropout=0.2), fcn, X, Y, idx
+
+
+def test_a_failed_compile_falls_back_to_the_eager_step_with_the_same_numbers():
+    from tasa_data.policies.fused_fcn import FusedFCNTrainer
+
+    trainer, fcn, X, Y, idx = _trainer_and_batches()
+    eager = FusedFCNTrainer(fcn, torch.full((188,), 1 / 188), dropout=0.2)
+
+    def broken(*args):  # writes into the state, then fails like an inductor kernel that will not load
+        trainer.flat.add_(1.0)
+        raise OSError("kernel.so: file too short")
+
+    trainer._compiled, trainer._fused_adam = broken, False
+    losses = trainer.run(X, Y, idx, torch.Generator().manual_seed(5))
+    ref = eager.run(X, Y, idx, torch.Generator().manual_seed(5))
+    assert trainer._compiled is None  # later calls stay eager
+    assert torch.equal(losses, ref)
+    for a, b in zip(trainer.state_tensors(), eager.state_tensors()):
+        assert torch.equal(a, b)
+
+
+def test_compile_uses_a_private_kernel_cache_unless_one_is_set(monkeypatch, tmp_path):
+    from tasa_data.policies import fused_fcn
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    monkeypatch.setattr(fused_fcn, "_PRIVATE_CACHE", None)
+    first = fused_fcn.private_inductor_cache()
+    assert first.startswith(str(Path(tempfile.gettempdir()) / "tasa-inductor-")) and Path(first).is_dir()
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == first
+    assert fused_fcn.private_inductor_cache() == first  # one folder per process
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    assert fused_fcn.private_inductor_cache() == str(tmp_path)
+
+
+def test_compile_without_a_cpp_compiler_is_a_training_error(monkeypatch, tmp_path):
+    from tasa_data.policies import fused_fcn
+
+    monkeypatch.setattr(fused_fcn.shutil, "which", lambda name: None)
+    trainer = _trainer_and_batches()[0]
+    with pytest.raises(RuntimeError, match="C\\+\\+ compiler"):
+        trainer.compile()
+    assert trainer._compiled is None
+    root = write_dataset(tmp_path / "st", n_episodes=2, length=60, test_every=0)
+    opts = training.RunOptions(
+        dataset_root=root, output_dir=tmp_path / "run", epochs=1, batch_size=20, lr=1e-3, device="cpu",
+        compile=True, progress=False, val_split=None,
+    )  # fmt: skip
+    with pytest.raises(training.TrainingError, match="C\\+\\+ compiler"):
+        training.train_selftouch(opts, training.SelftouchSettings(profile=get_profile("default")))

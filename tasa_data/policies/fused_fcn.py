@@ -10,12 +10,19 @@ the same model (tests check it).
 
 from __future__ import annotations
 
+import atexit
+import logging
 import math
+import os
+import shutil
+import tempfile
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import torch
 from torch import Tensor, nn
+
+log = logging.getLogger(__name__)
 
 _SQRT_HALF = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
@@ -194,7 +201,14 @@ class FusedFCNTrainer:
         losses.mul_(0.5)
 
     def compile(self) -> None:
-        """Compile the multi-step function (one graph per steps-per-call shape; a few seconds to a minute once)."""
+        """Compile the multi-step function with inductor (one graph per steps-per-call shape, built at the first call:
+        about a minute for 8 steps on a loaded two-core CPU, longer for more; `run` falls back to eager if it fails).
+
+        Kernels go to a cache private to this process unless TORCHINDUCTOR_CACHE_DIR is set (`private_inductor_cache`).
+        """
+        if self.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "c++")):
+            raise RuntimeError("--compile=true on CPU needs a C++ compiler (g++ or c++ on PATH, or CXX): none found")
+        private_inductor_cache()
         self._fused_adam = False
         self._compiled = torch.compile(self._steps, dynamic=False)
 
@@ -217,11 +231,21 @@ class FusedFCNTrainer:
             torch.rand(n_steps, batch, w, device=self.device, generator=generator) for w in self.widths_with_dropout
         ]
         losses = torch.empty(n_steps, device=self.device)
-        fn = self._compiled if self._compiled is not None else self._steps
         rows = idx.reshape(-1)  # index_select of flat rows: about 3x faster than advanced indexing with (steps, batch)
         xb = torch.index_select(X, 0, rows).view(n_steps, batch, X.shape[1])
         yb = torch.index_select(Y, 0, rows).view(n_steps, batch, Y.shape[1])
-        fn(xb, yb, rand, losses)
+        if self._compiled is None:
+            self._steps(xb, yb, rand, losses)
+            return losses
+        saved = [t.clone() for t in self.state_tensors()]
+        try:
+            self._compiled(xb, yb, rand, losses)
+        except Exception as e:  # inductor could not build or load its kernels: the same steps, eagerly
+            log.warning("torch.compile of the training step failed (%s: %s); training eagerly", type(e).__name__, e)
+            self._compiled, self._fused_adam = None, True
+            for t, v in zip(self.state_tensors(), saved):
+                t.copy_(v)
+            self._steps(xb, yb, rand, losses)
         return losses
 
     def state_tensors(self) -> list[Tensor]:
@@ -250,6 +274,27 @@ class FusedFCNTrainer:
             total += (d2 * self.colw).sum()
         n = max(X.shape[0], 1)
         return float(total / n), per_col / n
+
+
+_PRIVATE_CACHE: str | None = None
+
+
+def private_inductor_cache() -> str:
+    """Point inductor's kernel cache at a folder of this process's own (removed at exit), unless the user set
+    TORCHINDUCTOR_CACHE_DIR; returns the folder in use.
+
+    The shared default (/tmp/torchinductor_<user>) is written by every concurrent compile on the machine, and a
+    kernel library read while another process rewrites it fails to load ("file too short"). A private folder
+    costs a fresh compile per process; set TORCHINDUCTOR_CACHE_DIR to reuse kernels across runs.
+    """
+    global _PRIVATE_CACHE
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
+        return os.environ["TORCHINDUCTOR_CACHE_DIR"]
+    if _PRIVATE_CACHE is None:
+        _PRIVATE_CACHE = tempfile.mkdtemp(prefix="tasa-inductor-")
+        atexit.register(shutil.rmtree, _PRIVATE_CACHE, True)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = _PRIVATE_CACHE
+    return _PRIVATE_CACHE
 
 
 class _StepGraph:

@@ -385,7 +385,10 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     if graphed:
         log.info("phase 1 step: %d fused steps of batch %d captured as one CUDA graph", K, B)
     elif opts.compile:
-        trainer.compile()
+        try:
+            trainer.compile()
+        except RuntimeError as e:  # no C++ compiler: say so before training, not with an inductor traceback
+            raise TrainingError(str(e)) from None
 
     mean_pred = None
     if Yv is not None:
@@ -422,6 +425,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     samples_done = 0
     compile_s: float | None = None
     first_step_at: float | None = None  # wall clock (time.time) when the first call returned
+    first_step_cpu_s: float | None = None
     last_loss = math.nan
     try:
         for epoch in range(epoch0, opts.epochs):
@@ -440,6 +444,9 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
                 losses.append(out)
                 if first_step_at is None:
                     first_step_at = time.time()
+                    # This process's CPU seconds so far (imports, load, build, first call): what launch to first
+                    # step takes on a quiet machine, whatever the load now.
+                    first_step_cpu_s = time.process_time()
                 if (graphed or opts.compile) and compile_s is None:
                     # The first compiled call compiles; keep it out of the throughput figure.
                     compile_s = time.perf_counter() - t0
@@ -469,7 +476,8 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "policy": "tasa_selftouch",
         "dataset": str(opts.dataset_root),
         "device": device.type,
-        "compiled": opts.compile and not graphed,
+        "compiled": trainer._compiled is not None,  # False after a failed compile (eager fallback)
+        "steps_per_call": K,
         "cuda_graph": graphed,
         "compile_s": compile_s,
         "train_frames": n,
@@ -482,6 +490,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "samples_per_s": samples_done / wall if wall > 0 else 0.0,
         "dataset_load_s": load_s,
         "first_step_at": first_step_at,
+        "first_step_cpu_s": first_step_cpu_s,
         "final_train_loss": last_loss,
         "history": history,
     }
