@@ -179,3 +179,132 @@ def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path):
 def test_missing_selftouch_checkpoint_is_a_clear_error():
     with pytest.raises(ValueError, match="selftouch_path"):
         TasaMotionPolicy(TasaMotionConfig(device="cpu", variant="rt_self"))
+
+
+def _ticks(policy: TasaMotionPolicy, q: torch.Tensor, T: torch.Tensor, c0: torch.Tensor | None = None) -> torch.Tensor:
+    """predict_step over a (B, L, ...) sequence, [action, tactile, state] per tick stacked as (L, B, out)."""
+    policy.reset()
+    out = []
+    for t in range(q.shape[1]):
+        batch = {"observation.state": q[:, t], "observation.tactile": T[:, t]}
+        if t == 0 and c0 is not None:
+            batch["action"] = c0
+        s = policy.predict_step(batch)
+        out.append(torch.cat([s["action"], s["tactile"], s["state"]], dim=-1))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize(
+    "variant,kw",
+    [
+        ("rt_self", {}),
+        ("rt_self", {"selftouch_source": "measured"}),
+        ("rt_self", {"inference_mix": 0.6}),
+        ("rt_ext", {}),
+        ("rt_ext", {"selftouch_source": "measured"}),
+        ("rt_only", {"inference_mix": 0.6}),
+    ],
+)
+@pytest.mark.parametrize("B", [1, 3])
+def test_buffered_fast_tick_equals_the_module_path_to_float32_rounding(st_paths, variant, kw, B):
+    policy = make(st_paths, variant, **kw).eval()
+    q, T, c0 = torch.rand(B, 25, 8) * 2 - 1, torch.rand(B, 25, 180) * 2 - 1, torch.rand(B, 8) * 2 - 1
+    runs = {}
+    for name, folded, fast in (("fast", True, True), ("plan", True, False), ("module", False, False)):
+        policy.folded_tick, policy.fast_tick = folded, fast
+        runs[name] = _ticks(policy, q, T, c0 if B == 3 else None)  # B = 3 starts from a recorded command
+    torch.testing.assert_close(runs["fast"], runs["module"], rtol=1e-4, atol=2e-5)
+    torch.testing.assert_close(runs["plan"], runs["module"], rtol=1e-4, atol=2e-5)
+
+
+def test_fast_tick_returns_new_tensors_and_follows_weight_changes_mid_episode(st_paths):
+    policy = make(st_paths, "rt_self").eval()
+    q, T = torch.rand(1, 6, 8) * 2 - 1, torch.rand(1, 6, 180) * 2 - 1
+    runs = []
+    for fast in (True, False):
+        policy.fast_tick = fast
+        policy.folded_tick = fast
+        policy.reset()
+        bias = policy.decoder[0].bias.detach().clone()
+        acts = []
+        for t in range(6):
+            if t == 3:  # weights change mid-episode (a training step): the next tick uses them, state kept
+                with torch.no_grad():
+                    policy.decoder[0].bias.add_(0.3)
+            acts.append(policy.select_action({"observation.state": q[:, t], "observation.tactile": T[:, t]}))
+        kept = [a.clone() for a in acts]
+        policy.select_action({"observation.state": q[:, 0], "observation.tactile": T[:, 0]})
+        for a, k in zip(acts, kept):  # an action handed out earlier is not overwritten by later ticks
+            assert torch.equal(a, k)
+        runs.append(torch.stack(acts))
+        with torch.no_grad():
+            policy.decoder[0].bias.copy_(bias)
+    torch.testing.assert_close(runs[0], runs[1], rtol=1e-4, atol=1e-5)
+
+
+def test_fast_tick_refuses_a_batch_size_change_within_an_episode(st_paths):
+    policy = make(st_paths, "rt_self").eval()
+    policy.select_action({"observation.state": torch.zeros(1, 8), "observation.tactile": torch.zeros(1, 180)})
+    with pytest.raises(ValueError, match="reset"):
+        policy.select_action({"observation.state": torch.zeros(2, 8), "observation.tactile": torch.zeros(2, 180)})
+    policy.reset()
+    assert policy.select_action(
+        {"observation.state": torch.zeros(2, 8), "observation.tactile": torch.zeros(2, 180)}
+    ).shape == (
+        2,
+        8,
+    )
+
+
+def test_tasa_processors_equal_lerobots_stock_steps(st_paths):
+    import numpy as np
+    from lerobot.processor import make_default_pre_post_processors
+
+    from tasa_data.policies.processor_tasa_motion import make_tasa_motion_pre_post_processors
+    from tasa_data.policies.training import policy_features
+
+    policy = make(st_paths, "rt_self")
+    cfg = policy.config
+
+    class _Arrays:
+        n_joints, n_tactile = 8, 180
+
+    cfg.input_features, cfg.output_features = policy_features(_Arrays())  # type: ignore[arg-type]
+    lo = np.linspace(-0.5, 0.2, 8)
+    hi = lo + np.linspace(0.5, 2.0, 8)
+    hi[2] = lo[2]  # a constant joint: lerobot maps it to -1
+    stats: dict = {
+        "observation.state": {"min": lo, "max": hi},
+        "action": {"min": lo, "max": hi},
+        "observation.tactile": {"min": np.full(180, 3.0), "max": np.full(180, 300.0)},
+    }
+    pre, post = make_tasa_motion_pre_post_processors(cfg, dataset_stats=stats)
+    stock_pre, stock_post = make_default_pre_post_processors(cfg, stats)
+    for _ in range(3):  # the second and later calls run on the cached constants
+        obs = {"observation.state": torch.rand(8) * 3 - 1, "observation.tactile": torch.rand(180) * 300}
+        obs["observation.state"][2] = float(lo[2])
+        got, want = pre(obs), stock_pre(obs)
+        for key in obs:
+            torch.testing.assert_close(got[key], want[key], rtol=1e-6, atol=1e-6)
+        assert torch.all(got["observation.state"][:, 2] == -1.0)
+        act = torch.rand(1, 8) * 2 - 1
+        torch.testing.assert_close(post(act), stock_post(act), rtol=1e-6, atol=1e-6)
+    # lerobot's hotswap_stats (new statistics on a copy of the pipeline) is not hidden by the cached constants
+    from lerobot.processor import hotswap_stats
+
+    moved = {k: {"min": v["min"] + 1.0, "max": v["max"] + 2.0} for k, v in stats.items()}
+    obs = {"observation.state": torch.rand(8), "observation.tactile": torch.rand(180) * 300}
+    got, want = hotswap_stats(pre, moved)(obs), hotswap_stats(stock_pre, moved)(obs)
+    for key in obs:
+        torch.testing.assert_close(got[key], want[key], rtol=1e-6, atol=1e-6)
+
+
+def test_fast_tick_works_under_inference_mode_and_after_it(st_paths):
+    policy = make(st_paths, "rt_self").eval()
+    frame = {"observation.state": torch.rand(1, 8), "observation.tactile": torch.rand(1, 180)}
+    with torch.inference_mode():  # lerobot-eval's context: the buffers are made here
+        a1 = policy.select_action(frame)
+    a2 = policy.select_action(frame)  # and updated in place outside it
+    policy.fast_tick = policy.folded_tick = False
+    policy.reset()
+    torch.testing.assert_close(torch.cat([a1, a2]), torch.cat([policy.select_action(frame) for _ in range(2)]))

@@ -11,10 +11,13 @@ keeps the recurrent state across calls until `reset()`.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
+from scipy.special import erf
 from torch import Tensor, nn
 
 import tasa_data.policies.processor_steps  # noqa: F401  (registers the processor steps its checkpoints name)
@@ -24,6 +27,8 @@ from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
 from tasa_data.policies.scaling import MinMaxScaler, from_unit
 
 PAD_KEY = f"{STATE_KEY}_is_pad"
+# 0-d float32 constants: the cheapest scalar operand of a numpy ufunc
+_SQRT_HALF, _HALF, _ONE, _ZERO = (np.array(v, np.float32) for v in (math.sqrt(0.5), 0.5, 1.0, 0.0))
 log = logging.getLogger(__name__)
 
 
@@ -53,6 +58,8 @@ class _InferencePlan:
     def __init__(self, policy: TasaMotionPolicy) -> None:
         cell = policy.cell
         self.lstm = (cell.weight_ih.detach(), cell.weight_hh.detach(), cell.bias_ih.detach(), cell.bias_hh.detach())
+        w = cell.weight_ih
+        self.cpu_float32 = w.device.type == "cpu" and w.dtype == torch.float32  # what _FastTick runs on
         lins = [m for m in policy.decoder if isinstance(m, nn.Linear)]
         self.dec = [(m.weight.detach(), m.bias.detach()) for m in lins]
         self.fcn: list[tuple[Tensor, Tensor]] = []
@@ -87,6 +94,139 @@ class _InferencePlan:
         return torch.addmm(b2, torch.relu(torch.addmm(b1, h, w1.t())), w2.t())
 
 
+class _FastTick:
+    """One tick on preallocated CPU float32 buffers: torch GEMMs (MKL, torch's thread setting), numpy in place.
+
+    The plan's arithmetic rearranged so that a steady tick is 7 `torch.addmm` and about 25 numpy ufunc calls
+    on views made once, with one new tensor (the decoder output, which the caller keeps): torch's dispatch
+    costs several microseconds per small op, a numpy ufunc about one, and torch's GELU goes through oneDNN
+    (about 25 us at these sizes). Rearrangements, each exact or to float32 rounding:
+    - The LSTM input [q, s_hat, T] (or [q, T, T - s_hat]) and h share one buffer [q | T | g | h], and the four
+      weight blocks one matrix: the gates are one GEMM. s_hat = s_scale * gelu + s_shift is folded into the
+      weights, so the FCN's last layer writes straight into that buffer.
+    - Gate rows are reordered to (i, f, o, g) with the sigmoid rows halved: sigmoid(x) = (1 + tanh(x / 2)) / 2,
+      so one tanh covers all four gates.
+    - GELU is computed as 2 gelu(z) = z (1 + erf(z / sqrt 2)) (scipy's float32 erf) and the factor 1/2 moved
+      into the next layer's weights (a power of two: exact).
+    The recurrent state (h, c) and the next tick's FCN output live in the buffers.
+    """
+
+    def __init__(self, policy: TasaMotionPolicy, plan: _InferencePlan, batch: int) -> None:
+        cfg = policy.config
+        n, nt, H = policy.n_joints, policy.n_tactile, cfg.hidden_dim
+        self.n, self.nt, self.H, self.batch = n, nt, H, batch
+        self.uses_selftouch = cfg.uses_selftouch
+        self.predicted = cfg.uses_selftouch and cfg.selftouch_source == "predicted"
+        w_ih, w_hh, b_ih, b_hh = plan.lstm
+        w_q = w_ih[:, :n]
+        bias = b_ih + b_hh
+        blocks = [w_q]
+        if cfg.variant == "rt_only":  # x = [q, T]
+            blocks.append(w_ih[:, n : n + nt])
+        else:
+            if cfg.variant == "rt_self":  # x = [q, s, T]
+                w_s, w_t = w_ih[:, n : n + nt], w_ih[:, n + nt :]
+            else:  # rt_ext, x = [q, T, T - s]: W_T T + W_E (T - s) = (W_T + W_E) T - W_E s
+                w_e = w_ih[:, n + nt :]
+                w_s, w_t = -w_e, w_ih[:, n : n + nt] + w_e
+            # s = s_scale * gelu + s_shift and the buffer holds 2 gelu
+            blocks += [w_t, w_s * (plan.s_scale * 0.5)]
+            bias = bias + w_s @ plan.s_shift
+        blocks.append(w_hh)
+        order = torch.cat([torch.arange(0, 2 * H), torch.arange(3 * H, 4 * H), torch.arange(2 * H, 3 * H)])
+        half = torch.ones(4 * H, 1)
+        half[: 3 * H] = 0.5
+        w_all = (torch.cat(blocks, dim=1)[order] * half).contiguous()
+        self.w_all_t, self.b_all = w_all.t(), (bias[order] * half[:, 0]).contiguous()
+        (w1, b1), (w2, b2) = plan.dec
+        self.w1_t, self.b1, self.w2_t, self.b2 = w1.t(), b1, w2.t(), b2
+        self.fcn = [(w.t() if k == 0 else (w * 0.5).t(), b) for k, (w, b) in enumerate(plan.fcn)]
+        K = n + nt + (nt if self.uses_selftouch else 0) + H
+        f32 = np.float32
+        self.xh = np.zeros((batch, K), f32)
+        self.xh_t = torch.from_numpy(self.xh)
+        self.x_q, self.x_t = self.xh[:, :n], self.xh[:, n : n + nt]
+        self.x_q_t, self.x_t_t = self.xh_t[:, :n], self.xh_t[:, n : n + nt]
+        self.h, self.h_t = self.xh[:, K - H :], self.xh_t[:, K - H :]
+        self.gates = np.zeros((batch, 4 * H), f32)
+        self.gates_t = torch.from_numpy(self.gates)
+        g = self.gates
+        self.sig, self.g_i, self.g_f = g[:, : 3 * H], g[:, :H], g[:, H : 2 * H]
+        self.g_o, self.g_g = g[:, 2 * H : 3 * H], g[:, 3 * H :]
+        self.c = np.zeros((batch, H), f32)
+        self.tmp_h = np.zeros((batch, H), f32)
+        self.d1 = np.zeros((batch, w1.shape[0]), f32)
+        self.d1_t = torch.from_numpy(self.d1)
+        self.fcn_in_t = torch.from_numpy(np.zeros((batch, 2 * n), f32))
+        # FCN layer outputs: the hidden ones in their own buffers, the last one in the LSTM input's g block
+        outs: list[np.ndarray] = [np.zeros((batch, w.shape[0]), f32) for w, _ in plan.fcn[:-1]]
+        if self.uses_selftouch:
+            outs.append(self.xh[:, n + nt : n + 2 * nt])
+        self.fcn_out = [(o, torch.from_numpy(o) if o.base is None else self.xh_t[:, n + nt : n + 2 * nt]) for o in outs]
+        self.fcn_tmp = [np.zeros(o.shape, f32) for o in outs]
+        self.g_valid = False  # the g block holds this tick's FCN output (computed at the end of the last tick)
+
+    def copy_state(self, other: _FastTick) -> None:
+        """Carry the recurrent state over from the tick this one replaces (weights changed mid-episode)."""
+        self.h[...] = other.h
+        self.c[...] = other.c
+        if self.uses_selftouch and other.g_valid:
+            self.fcn_out[-1][0][...] = other.fcn_out[-1][0]
+            self.g_valid = True
+
+    def zero_state(self) -> None:
+        self.h.fill(0.0)
+        self.c.fill(0.0)
+        self.g_valid = False
+
+    def _fcn(self, x: Tensor) -> None:
+        """2 gelu of every FCN layer, the last into the LSTM input (x: (B, 2n) [q, command], normalised)."""
+        mul, add = np.multiply, np.add
+        for (w_t, b), (out, out_t), tmp in zip(self.fcn, self.fcn_out, self.fcn_tmp):
+            torch.addmm(b, x, w_t, out=out_t)
+            mul(out, _SQRT_HALF, out=tmp)
+            erf(tmp, out=tmp)
+            add(tmp, _ONE, out=tmp)
+            mul(out, tmp, out=out)
+            x = out_t
+
+    def step(self, q: Tensor, tactile: Tensor, given: Tensor | None, last: Tensor | None, mix: float) -> Tensor:
+        """One tick from normalised (B, n) q and (B, nt) T (`given`: the recorded command in force, if any;
+        `last`: the previous tick's output); returns the decoder output (B, nt + 2n), a new tensor."""
+        n, nt = self.n, self.nt
+        if last is not None and mix < 1.0:
+            torch.lerp(last[:, nt : nt + n], q, mix, out=self.x_q_t)
+            torch.lerp(last[:, :nt], tactile, mix, out=self.x_t_t)
+        else:  # torch's copy_ into the buffer's tensor view: cheaper than going through .numpy()
+            self.x_q_t.copy_(q)
+            self.x_t_t.copy_(tactile)
+        if self.uses_selftouch and not self.g_valid:
+            # the command in force: the recorded one, else the policy's last, else (first tick) q itself
+            in_force = given if given is not None else self.x_q_t if last is None else last[:, nt + n :]
+            self.fcn_in_t[:, :n].copy_(self.x_q_t)
+            self.fcn_in_t[:, n:].copy_(in_force)
+            self._fcn(self.fcn_in_t)
+        mul, add, tanh = np.multiply, np.add, np.tanh
+        torch.addmm(self.b_all, self.xh_t, self.w_all_t, out=self.gates_t)
+        tanh(self.gates, out=self.gates)
+        sig, c, h, tmp = self.sig, self.c, self.h, self.tmp_h
+        mul(sig, _HALF, out=sig)
+        add(sig, _HALF, out=sig)
+        mul(c, self.g_f, out=c)
+        mul(self.g_i, self.g_g, out=tmp)
+        add(c, tmp, out=c)
+        tanh(c, out=h)
+        mul(h, self.g_o, out=h)
+        torch.addmm(self.b1, self.h_t, self.w1_t, out=self.d1_t)
+        np.maximum(self.d1, _ZERO, out=self.d1)
+        y = torch.addmm(self.b2, self.d1_t, self.w2_t)
+        if self.predicted:
+            # s_hat_{t+1} from (q_hat_{t+1}, q_hat_cmd_{t+1}): y's last 2n columns, already in the FCN's order
+            self._fcn(y[:, nt:])
+        self.g_valid = self.predicted
+        return y
+
+
 class TasaMotionPolicy(PreTrainedPolicy):
     """Motion LSTM as a lerobot policy: forward -> (loss, metrics); select_action -> next command."""
 
@@ -95,6 +235,9 @@ class TasaMotionPolicy(PreTrainedPolicy):
     # predict_step on the folded, detached tick weights (_InferencePlan); False runs the module path, the
     # reference the plan is tested against (and the "before" of benchmarks/bench_inference.py).
     folded_tick: bool = True
+    # With folded_tick, CPU float32 ticks run on preallocated buffers (_FastTick); False keeps the plan's ops.
+    # Switch either only between episodes (after reset()).
+    fast_tick: bool = True
 
     def __init__(self, config: TasaMotionConfig, dataset_stats: dict | None = None, **kwargs):
         super().__init__(config)
@@ -357,10 +500,11 @@ class TasaMotionPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the recurrent state and the closed-loop memory (call at the start of every episode)."""
-        self._hc: tuple[Tensor, Tensor] | None = None
-        self._last: dict[str, Tensor] | None = None
-        self._s_next: Tensor | None = None
-        self._in_force: Tensor | None = None
+        d = self.__dict__
+        d["_hc"] = None  # (h, c) of the plan and module paths
+        d["_y"] = None  # the last tick's decoder output [T_hat, q_hat, q_hat_cmd] (normalised)
+        d["_s_next"] = None
+        d["_fresh"] = True  # the fast tick's buffers hold no state of this episode yet
 
     def _plan(self) -> _InferencePlan:
         """The folded tick weights, rebuilt when any parameter or buffer changed (training, loading, .to()).
@@ -381,6 +525,88 @@ class TasaMotionPolicy(PreTrainedPolicy):
             d["_plan_cache"], d["_plan_key"] = plan, [(t.data_ptr(), t._version) for t in tensors]
         return plan
 
+    def _fast(self, plan: _InferencePlan, batch: int) -> _FastTick:
+        """The buffered tick for this plan and batch size (state carried over when only the weights changed)."""
+        d = self.__dict__
+        fast: _FastTick | None = d.get("_fast_cache")
+        if fast is not None and fast.batch == batch and d.get("_fast_plan") is plan:
+            return fast
+        if not d["_fresh"] and (fast is None or fast.batch != batch):
+            raise ValueError(
+                f"tasa_motion: batch size changed from {None if fast is None else fast.batch} to {batch} "
+                "within an episode; call reset() first"
+            )
+        # buffers as normal tensors even when the first call is under torch.inference_mode (as lerobot-eval
+        # makes it): inference tensors could not be updated in place by a later call outside it
+        with torch.inference_mode(False), torch.no_grad():
+            new = _FastTick(self, plan, batch)
+        if fast is not None and not d["_fresh"]:
+            new.copy_state(fast)
+        d["_fast_cache"], d["_fast_plan"] = new, plan
+        return new
+
+    def _tick(self, batch: dict[str, Tensor]) -> Tensor:
+        """One tick (see predict_step): the decoder output (B, nt + 2n), normalised; a new tensor each call."""
+        q = _batched(batch[STATE_KEY])
+        tactile = _batched(batch[TACTILE_KEY])
+        cfg = self.config
+        d = self.__dict__
+        last: Tensor | None = d["_y"]
+        nt, n = self.n_tactile, self.n_joints
+        given = batch.get(ACTION_KEY)
+        if given is not None:
+            given = _batched(given)
+        plan = self._plan() if self.folded_tick else None
+        if (
+            plan is not None
+            and self.fast_tick
+            and plan.cpu_float32
+            and q.device.type == "cpu"
+            and d["_hc"] is None  # an episode begun on another path stays on it
+        ):
+            fast = self._fast(plan, q.shape[0])
+            if d["_fresh"]:
+                fast.zero_state()
+                d["_fresh"] = False
+            y = fast.step(q, tactile, given, last, cfg.inference_mix)
+            d["_y"] = y
+            return y
+        if not d["_fresh"]:
+            raise ValueError("tasa_motion: this episode ran on the fast tick; call reset() before changing paths")
+        selftouch = plan.selftouch if plan is not None else self.selftouch_of
+        in_force = given if given is not None else None if last is None else last[:, nt + n :]
+        if in_force is None:
+            in_force = q  # first tick without a recorded command: the hand is taken to be at its target
+        if last is not None and cfg.inference_mix < 1.0:
+            a = cfg.inference_mix
+            q = torch.lerp(last[:, nt : nt + n], q, a)
+            tactile = torch.lerp(last[:, :nt], tactile, a)
+        s_in = None
+        if cfg.uses_selftouch:
+            s_in = d["_s_next"] if d["_s_next"] is not None else selftouch(q, in_force)
+        hc = d["_hc"]
+        if hc is None:
+            zeros = q.new_zeros(q.shape[0], cfg.hidden_dim)
+            hc = (zeros, zeros)
+        x = self.build_input(q, tactile, s_in)
+        if plan is not None:
+            h, c = torch.lstm_cell(x, hc, *plan.lstm)
+            y = plan.decode(h)
+        else:
+            h, c = self.cell(x, hc)
+            y = self.decoder(h)
+        d["_hc"] = (h, c)
+        if cfg.uses_selftouch:
+            # c_hat is sent now, so it is the command in force at t+1, paired with q_hat_{t+1} (as in training).
+            _, q_hat, c_hat = self.split(y)
+            d["_s_next"] = selftouch(q_hat, c_hat) if cfg.selftouch_source == "predicted" else None
+        d["_y"] = y
+        return y
+
+    def _as_dict(self, y: Tensor) -> dict[str, Tensor]:
+        t_hat, q_hat, c_hat = self.split(y)
+        return {"action": c_hat, "tactile": t_hat, "state": q_hat}
+
     @torch.no_grad()
     def predict_step(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """One 10 Hz tick: normalised q_t, T_t (and optionally `action`, the command in force at t, i.e. the one
@@ -389,57 +615,26 @@ class TasaMotionPolicy(PreTrainedPolicy):
         Returns normalised `action` (q_hat_cmd_{t+1}, the command to send), `tactile` (T_hat_{t+1}) and
         `state` (q_hat_{t+1}); the recurrent state carries over to the next call until `reset()`.
         """
-        q = _batched(batch[STATE_KEY])
-        tactile = _batched(batch[TACTILE_KEY])
-        cfg = self.config
-        plan = self._plan() if self.folded_tick else None
-        selftouch = plan.selftouch if plan is not None else self.selftouch_of
-        in_force = batch.get(ACTION_KEY)
-        in_force = _batched(in_force) if in_force is not None else self._in_force
-        if in_force is None:
-            in_force = q  # first tick without a recorded command: the hand is taken to be at its target
-        if self._last is not None and cfg.inference_mix < 1.0:
-            a = cfg.inference_mix
-            q = torch.lerp(self._last["state"], q, a)
-            tactile = torch.lerp(self._last["tactile"], tactile, a)
-        s_in = None
-        if cfg.uses_selftouch:
-            s_in = self._s_next if self._s_next is not None else selftouch(q, in_force)
-        if self._hc is None:
-            zeros = q.new_zeros(q.shape[0], cfg.hidden_dim)
-            self._hc = (zeros, zeros)
-        x = self.build_input(q, tactile, s_in)
-        if plan is not None:
-            h, c = torch.lstm_cell(x, self._hc, *plan.lstm)
-            y = plan.decode(h)
-        else:
-            h, c = self.cell(x, self._hc)
-            y = self.decoder(h)
-        self._hc = (h, c)
-        t_hat, q_hat, c_hat = self.split(y)
-        if cfg.uses_selftouch:
-            # c_hat is sent now, so it is the command in force at t+1, paired with q_hat_{t+1} (as in training).
-            self._s_next = selftouch(q_hat, c_hat) if cfg.selftouch_source == "predicted" else None
-        self._in_force = c_hat  # sent now, so it is the command in force at the next tick
-        self._last = {"action": c_hat, "tactile": t_hat, "state": q_hat}
-        return self._last
+        return self._as_dict(self._tick(batch))
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """The next commanded joints (normalised; the postprocessor turns them into rad)."""
-        return self.predict_step(batch)["action"]
+        return self._tick(batch)[:, self.n_tactile + self.n_joints :]
 
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         return self.select_action(batch).unsqueeze(1)
 
     def last_prediction_physical(self) -> dict[str, Tensor] | None:
         """The last tick's predictions in rad and tactile counts (None before the first call)."""
-        if self._last is None:
+        y = self.__dict__["_y"]
+        if y is None:
             return None
+        last = self._as_dict(y)
         return {
-            "action": self.action_scaler.unnormalize(self._last["action"]),
-            "tactile": self.tactile_scaler.unnormalize(self._last["tactile"]),
-            "state": self.state_scaler.unnormalize(self._last["state"]),
+            "action": self.action_scaler.unnormalize(last["action"]),
+            "tactile": self.tactile_scaler.unnormalize(last["tactile"]),
+            "state": self.state_scaler.unnormalize(last["state"]),
         }
 
     def get_optim_params(self) -> list:
