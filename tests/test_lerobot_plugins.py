@@ -144,16 +144,19 @@ class TestConnectedPair:
         _, robot, _ = connected
         target = P.home_pose + 0.1 * (P.joint_limits[:, 1] - P.home_pose)
         keys = list(robot.action_features)
-        deadline = time.monotonic() + 15.0
+        # The budget is simulated time (5 s of the world), so a busy host that slows the world only makes the
+        # test take longer; the wall-clock cap only catches a world that stopped.
+        sim_start = robot.sim.stats()["sim_s"]
+        wall_cap = time.monotonic() + 180.0
         err = np.inf
-        while time.monotonic() < deadline:
+        while robot.sim.stats()["sim_s"] - sim_start < 5.0 and time.monotonic() < wall_cap:
             robot.send_action(dict(zip(keys, target)))  # the stale-target hold needs fresh targets
             obs = robot.get_observation()
             err = np.max(np.abs(np.array([obs[k] for k in keys]) - target))
             if err < 0.05:
                 break
             time.sleep(0.02)
-        assert err < 0.05
+        assert err < 0.05, f"{err:.3f} rad off after {robot.sim.stats()['sim_s'] - sim_start:.1f} s of simulated time"
         sent = robot.send_action(dict(zip(keys, P.joint_limits[:, 1] + 1.0)))
         np.testing.assert_allclose([sent[k] for k in keys], P.joint_limits[:, 1])
 
