@@ -85,6 +85,17 @@ def test_expert_succeeds_on_the_training_cells(task):
         assert np.abs(e.ground_truth["external_force"]).sum() > 0
 
 
+@pytest.mark.e2e
+def test_coin_expert_keeps_the_pads_off_the_slots_rails():
+    """Carried to the right slot, the round tips used to roll toward the 1 yen coin's centre; the pads then met the
+    slot's rails before 60 % of the coin was through, the rails took the squeeze and the coin dropped (these seeds
+    failed before the fix). The expert holds where the pads sit on the coin: the coin goes in and is not dropped."""
+    cond = {"coin": "1yen", "slot": "right"}
+    seeds = [2003, 2005, 2006]
+    eps = generate_batch("coin", seeds, [cond] * len(seeds), steps=60)
+    assert [bool(e.success) for e in eps] == [True] * len(seeds)  # success: through the slot before any drop
+
+
 def _angle_probe_data(seeds: range):
     cells = _train_cells("pencil")
     conds = [c for c in cells for _ in seeds]

@@ -16,6 +16,9 @@ Jacobian toward
   it backs off and realigns; inside the fixture it only pushes along the axis (slowly where the pads ride on
   the fixture); then it holds there.
 
+The coin's grip also keeps where the pads sit on it: the round tips roll on its faces as the fingers turn, and a
+contact rolled toward the coin's centre puts the pads on the slot's rails before the coin is in (`_HOLD_ROLL`).
+
 The grip is kept by a separation target on the fingertips (the object's thickness less
 `preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings (the clip: the settled
 grip force). The Jacobian maps joint motion to motion of the object as if it stuck in the pads: the lead
@@ -65,6 +68,14 @@ _ENTRY_ZONE_M = 0.002  # within this of the entrance the expert slows down (tigh
 _BLOCKED_M = 0.0015  # the object lags the wanted depth by this much: blocked on the rim, back off and realign
 _BACKOFF_M = 0.002  # how far before the entrance it backs off to
 _TIGHT_LEAD_M = 0.0005  # a tight fixture: the wanted depth leads the object by at most this before it is in
+# Where the pads sit on the coin is held (one-sided): the 12 mm-radius tips roll on the coin's faces as the fingers
+# turn, and the joints that carry a coin to the right slot turned them so that the contact rolled about 1.6 mm toward
+# the coin's centre (to the left slot it rolled about 2 mm back toward the trailing rim). Rolled forward, the pads
+# met the slot's rails before 60 % of a 1 yen coin was through; the rails then took the squeeze, the grip fell below
+# the hold force and the coin dropped (1 yen right: 5/10). The expert lets the contact roll back freely but
+# steers it back when it rolls ahead of where it sat at reset, or (a coin gripped further back) ahead of where the
+# pads still clear the rails at success (`Expert.roll0`; `Expert._grasp_jacobian`'s last row).
+_HOLD_ROLL = {"pencil": False, "coin": True, "clip": False}
 
 
 class TipKinematics:
@@ -164,6 +175,18 @@ class Expert:
         # A tight fixture (the coin's 0.25 mm) is entered at a third of the speed.
         self.entry_slowdown = 3.0 if clearance < 0.0005 else 1.0
         self.fk = TipKinematics(world)
+        # Where the pads sit on the object at reset, along its leading direction (object frame; the roll hold's goal).
+        gp0 = world.grip_points()[[world.i_idx, world.i_thb], 0]
+        self.roll0 = float(np.mean(gp0[np.isfinite(gp0)])) if np.isfinite(gp0).any() else np.inf
+        if self.spec.task == "coin":
+            # A contact this far behind the coin's centre keeps the pads off the rails until the coin is in: the
+            # coin's centre is then (2 frac - 1) r past the entrance, and a tip of radius R clears the rail's outer
+            # edge (h beyond the coin's face) from sqrt(R^2 - (R - h)^2) ahead of its contact on. A coin gripped
+            # further back (the big ones) is held only once it has rolled ahead of that.
+            r, R = self.spec.dims["radius"], float(world.kin.tip_radius[world.i_idx])
+            h = self.spec.dims["slot"][1] / 2 + op.slot_rail_m - self.spec.thickness / 2
+            clear = (2 * op.coin_inside_frac - 1) * r + np.sqrt(max(R * R - (R - h) ** 2, 0.0))
+            self.roll0 = max(self.roll0, -clear)
         # The grip of a flat object is held as a force: the settled grip at reset, through the PD loop's stiffness
         # as the pads see it (the grip force per metre of commanded squeeze).
         f0 = world.grip_force()
@@ -222,8 +245,10 @@ class Expert:
 
         Rows: leading point (3), scaled leading axis (3), scaled face normal (3), the squeeze of the pads' material
         points toward each other (1: the grip held as a force; the caller puts the commanded separation there
-        where the grip is a separation target), and the scaled turn of the tips' centre line against the face
-        normal (3, held at zero: the tips turn with the object, they do not shear it).
+        where the grip is a separation target), the scaled turn of the tips' centre line against the face
+        normal (3, held at zero: the tips turn with the object, they do not shear it), and the roll (1): how the
+        tips' mid-point moves along the leading axis a relative to the object, which moves the contacts of the
+        round tips along the object's faces as the tips turn (the material points stay stuck).
         """
         i, j = self.world.i_idx, self.world.i_thb
         pos, rot = self.fk(q[None] + self._probe)
@@ -254,7 +279,9 @@ class Expert:
         line = (cI - cT) / np.linalg.norm(cI - cT, axis=-1, keepdims=True)
         dline = s * (line[1:] - line[0]) - s * np.cross(om, line[0])
         squeeze = -(dd @ n)[:, None]  # the pads' material points pressed toward each other (grip)
-        cols = np.hstack([dlead, da, du, squeeze, dline])
+        mid = 0.5 * (cI + cT)
+        droll = ((mid[1:] - mid[0]) - dM - np.cross(om, mid[0] - M0)) @ a
+        cols = np.hstack([dlead, da, du, squeeze, dline, droll[:, None]])
         return (cols / _FD_STEP_RAD).T
 
     def command(self) -> np.ndarray:
@@ -325,8 +352,13 @@ class Expert:
             err[:3] = (e @ err[:3]) * e
             err[3:9] = 0.0
         if self.flat:
-            err = np.hstack([err, np.zeros(3)])
-            rows = [*self.rows, 10, 11, 12]
+            # The roll: the pads' contacts (object frame) steered back once they have rolled ahead of where they sat
+            # at reset; behind it (toward the trailing rim) they roll freely (the row is left out).
+            gp = w.grip_points()[[w.i_idx, w.i_thb], 0]
+            roll = float(np.nanmean(gp)) if np.isfinite(gp).any() else self.roll0
+            hold_roll = _HOLD_ROLL[self.spec.task] and roll > self.roll0
+            err = np.hstack([err, np.zeros(3), np.clip(self.roll0 - roll, -_MAX_ERR_M, _MAX_ERR_M)])
+            rows = [*self.rows, 10, 11, 12, *([13] if hold_roll else [])]
             if _GRIP_AS_FORCE[self.spec.task]:
                 f = w.grip_force()
                 err[9] = (self.grip0 - 0.5 * (f[w.i_idx] + f[w.i_thb])) / self.grip_stiffness
