@@ -19,6 +19,12 @@ process: `load_episodes(root, split=None)`, and the second `LeRobotDataset(repo_
 one warms the OS cache and lerobot's imports). Prints each figure and the ratio compacted / stock (goal: at
 most 1.2x), the per-episode layout before compaction for reference, and `load_episodes` of the 80k frames
 (goal: at most 0.5 s on a quiet machine). --quick: 100 episodes.
+
+Generation writing (issue 18): `tasa-sim generate`'s path (`tasa_data.sim.generate.write_dataset`) for 1,000
+self-touch episodes of 50 frames, with ground truth, in one run: the seconds spent simulating and the seconds
+spent writing (each simulated batch of 50 committed as one group, `DatasetWriter.write_episodes`), and their
+ratio (goal: writing at most 25 % of the simulation time). --quick: 100 episodes. `--generation` runs only this
+part, `--no-generation` only the reads.
 """
 
 from __future__ import annotations
@@ -224,17 +230,55 @@ def measure(paths: dict[str, Path], repeats: int) -> dict[tuple[str, str], float
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+GENERATION_FRAMES = 50
+
+
+def generation_figures(episodes: int) -> list[tuple[str, float | int | str, str, str]]:
+    """Simulate and write `episodes` x 50-frame self-touch episodes as `tasa-sim generate` does (a fresh
+    dataset in a temporary folder); the simulation and writing seconds and their ratio, measured in one run."""
+    import tempfile
+
+    from tasa_data.sim.generate import write_dataset
+
+    load = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="bench_generation_") as tmp:
+        root = Path(tmp) / "ds"
+        t = write_dataset(root, TASK, episodes, steps=GENERATION_FRAMES, fps=FPS, seed=0, batch_size=50)
+        data_files = len(list((root / "data").glob("*/*.parquet")))
+    gen_s, write_s = t["generate_s"], t["write_s"]
+    return [
+        ("generation: episodes x frames", f"{episodes} x {GENERATION_FRAMES}", "", ""),
+        ("generation: load average (1 min) at start", round(load[0], 2), "", ""),
+        ("generation: simulation", gen_s, "s", ""),
+        ("generation: writing (groups of 50)", write_s, "s", ""),
+        ("generation: writing per episode", 1e3 * write_s / episodes, "ms", ""),
+        ("generation: data files written", data_files, "", ""),
+        ("generation: writing / simulation", 100.0 * write_s / gen_s, "%", "<= 25 %"),
+    ]
+
+
+def _flag(name: str) -> bool:
+    if name in sys.argv:
+        sys.argv.remove(name)
+        return True
+    return False
+
+
 def _args() -> argparse.Namespace:
-    writer = "--writer" in sys.argv
-    if writer:
-        sys.argv.remove("--writer")
+    writer = _flag("--writer")
+    generation_only, no_generation = _flag("--generation"), _flag("--no-generation")
     args = parse_args(__doc__.splitlines()[0])
     args.writer = writer
+    args.generation, args.reads = not no_generation, not generation_only
     return args
 
 
 def main() -> int:
     args = _args()
+    if args.generation:
+        report("dataset", generation_figures(100 if args.quick else 1000), args.json)
+    if not args.reads:
+        return 0
     episodes = 100 if args.quick else 1000
     repeats = 3 if args.quick else 5
     paths = datasets_for(episodes, args.writer)

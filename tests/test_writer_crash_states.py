@@ -308,3 +308,167 @@ def test_old_staged_leftovers_outside_the_stock_globs_are_quarantined_too(tmp_pa
     for p in (encoder, info_tmp, sidecar_tmp):
         assert not p.exists() and (root / sidecar.QUARANTINE_DIR / p.relative_to(root)).exists()
     assert check_dataset(root).ok and not check_dataset(root).warnings
+
+
+# ----- a group commit (DatasetWriter.write_episodes): killed after each of its steps
+
+GROUP_LENGTHS = (17, 5, 11)  # the episodes of the group being saved
+GROUP_SEEDS = (7, 8, 9)
+
+
+def _save_group_killed_after(root: Path, monkeypatch: pytest.MonkeyPatch, k: int) -> list[str]:
+    """Save a group of three episodes (a new task string, with ground truth) and die right after its k-th step.
+
+    The steps: every file publication (`durable.publish`), each ground-truth file's rename, the sidecar records'
+    append and the journal's removal.
+    """
+    import os
+
+    from tasa_data.datasets import journal
+
+    steps: list[str] = []
+    real_publish, real_append, real_unlink, real_replace = (
+        durable.publish,
+        journal._append_records,
+        Path.unlink,
+        os.replace,
+    )
+    journal_dir = (root / sidecar.JOURNAL_DIR).resolve()
+    gt_dir = (root / sidecar.GROUND_TRUTH_DIR).resolve()
+
+    def step(name: str) -> None:
+        if len(steps) == k:
+            raise _Killed(f"killed before {name}")
+        steps.append(name)
+
+    def publish(tmp: Path, path: Path) -> None:
+        step(path.relative_to(root).as_posix())
+        real_publish(tmp, path)
+
+    def append(r: Path, records: list[EpisodeRecord]) -> None:
+        step("sidecar records")
+        real_append(r, records)
+
+    def unlink(self: Path, missing_ok: bool = False) -> None:
+        if self.resolve().parent == journal_dir:
+            step("journal removed")
+        real_unlink(self, missing_ok=missing_ok)
+
+    def replace(src: object, dst: object) -> None:
+        if Path(str(dst)).resolve().parent == gt_dir:
+            step(Path(str(dst)).relative_to(root).as_posix())
+        real_replace(src, dst)
+
+    w = DatasetWriter(root, "pencil").open()
+    monkeypatch.setattr(durable, "publish", publish)
+    monkeypatch.setattr(journal, "_append_records", append)
+    monkeypatch.setattr(Path, "unlink", unlink)
+    monkeypatch.setattr(os, "replace", replace)
+    items = []
+    for i, (n, seed) in enumerate(zip(GROUP_LENGTHS, GROUP_SEEDS, strict=True)):
+        frames = make_frames(n, seed=seed, task_string="a new task string" if i == 1 else "insert a lead")
+        gt = {"self_force": np.full((n, 3), float(seed), dtype=np.float32)}
+        items.append((frames, EpisodeRecord(0, "pencil", {"diameter": 2.0, "angle": 20}), gt))
+    try:
+        w.write_episodes(items)
+    except _Killed:
+        pass
+    finally:
+        monkeypatch.undo()
+        w._release_lock()
+    return steps
+
+
+# Journal, tasks.parquet (a new task), episodes metadata, stats.json, info.json, data file (the commit point),
+# three ground-truth files, the sidecar records, journal removed.
+GROUP_STEPS = 11
+GROUP_COMMIT = 6  # steps done when the group is committed
+
+
+def test_the_group_publish_sequence(tmp_path, monkeypatch):
+    root = tmp_path / "ds"
+    _committed(root)
+    steps = _save_group_killed_after(root, monkeypatch, GROUP_STEPS + 1)
+    assert steps == [
+        "meta/tasa/journal/episode_000002_to_000004.npz",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-002.parquet",
+        "meta/stats.json",
+        "meta/info.json",
+        "data/chunk-000/file-002.parquet",
+        "meta/tasa/ground_truth/episode_000002.npz",
+        "meta/tasa/ground_truth/episode_000003.npz",
+        "meta/tasa/ground_truth/episode_000004.npz",
+        "sidecar records",
+        "journal removed",
+    ]
+    assert not stock_view.stray_files(root)
+    assert not [p for p in root.rglob(f"{durable.STAGING_PREFIX}*")]
+
+
+def _group_outcome(root: Path, committed: int) -> str:
+    """'before' (the committed episodes only), 'after' (and the whole group), 'refused', or 'wrong: ...'."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    try:
+        ds = LeRobotDataset(f"local/{root.name}", root=root)
+        table = ds.hf_dataset.with_format("numpy")
+        marker = np.stack(table["observation.state"])[:, 0].astype(int).tolist() if ds.num_frames else []
+        last = ds[ds.num_frames - 1] if ds.num_frames else None
+    except Exception as e:
+        return f"refused ({type(e).__name__})"
+    lengths = [*LENGTHS[:committed], *GROUP_LENGTHS]
+    seeds = [*range(committed), *GROUP_SEEDS]
+    for name, m in (("before", committed), ("after", committed + len(GROUP_LENGTHS))):
+        want = [1000 * s + f for s, t in zip(seeds[:m], lengths[:m], strict=True) for f in range(t)]
+        if ds.num_episodes == m and marker == want and (last is None or int(last["observation.state"][0]) == want[-1]):
+            return name
+    return f"wrong: {ds.num_episodes} episodes, {ds.num_frames} frames"
+
+
+# Every step over a dataset with episodes; over a new dataset the steps where its outcome changes.
+@pytest.mark.parametrize(
+    ("committed", "k"),
+    [(len(LENGTHS), k) for k in range(GROUP_STEPS + 1)] + [(0, k) for k in (0, 1, GROUP_COMMIT - 1, GROUP_COMMIT, 9)],
+)
+def test_a_kill_right_after_each_step_of_a_group_commit(tmp_path, monkeypatch, k, committed):
+    root = tmp_path / "ds"
+    _committed(root, committed)
+    steps = _save_group_killed_after(root, monkeypatch, k)
+    assert len(steps) == k
+
+    outcome = _group_outcome(root, committed)
+    assert not outcome.startswith("wrong"), (steps, outcome)
+    if k >= GROUP_COMMIT:  # committed: the whole group is there, before any repair
+        assert outcome == "after", (steps, outcome)
+    elif committed and k != GROUP_COMMIT - 1:  # every earlier episode, none of the group
+        assert outcome == "before", (steps, outcome)
+    else:  # info.json announces the group before its data file (or nothing is committed yet): refused
+        assert outcome.startswith("refused"), (steps, outcome)
+    report = check_dataset(root)
+    assert report.ok == (outcome in ("before", "after")), (steps, outcome, report.problems)
+
+    fixed = repair(root)
+    n_group = len(GROUP_LENGTHS)
+    if k == 0:  # killed before the journal: the group was never saved
+        assert not fixed.replayed and not fixed.completed
+        if committed:
+            assert _group_outcome(root, committed) == "before"
+        return
+    # Once the journal is published the group is saved: replayed whole, or (committed) finished whole.
+    if k < GROUP_COMMIT:
+        assert fixed.replayed == list(range(committed, committed + n_group)), fixed
+    elif k < GROUP_STEPS:
+        assert fixed.completed == list(range(committed, committed + n_group)), fixed
+    assert _group_outcome(root, committed) == "after"
+    report = check_dataset(root)
+    assert report.ok and not report.warnings, (steps, report.problems, report.warnings)
+    assert [r.episode_index for r in sidecar.read_episodes(root)] == list(range(committed + n_group))
+    for i, seed in enumerate(GROUP_SEEDS):
+        gt = sidecar.load_ground_truth(root, committed + i)
+        assert gt["self_force"].shape == (GROUP_LENGTHS[i], 3) and float(gt["self_force"][0, 0]) == seed
+    assert not list((root / sidecar.JOURNAL_DIR).iterdir())
+    assert not list((root / durable.STAGING_DIR).iterdir())
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["total_tasks"] == 2 and info["total_episodes"] == committed + n_group
+    assert not repair(root).changed

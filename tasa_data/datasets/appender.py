@@ -1,6 +1,11 @@
 """The LeRobot v3.0 file appender: each episode as its own data and episodes-metadata parquet file and its
 videos, with meta/tasks.parquet, stats.json and info.json, each staged in `meta/tasa/staging/` and published
-atomically in PUBLISH_ORDER, in which every prefix loads correctly with stock lerobot or is refused by it."""
+atomically in PUBLISH_ORDER, in which every prefix loads correctly with stock lerobot or is refused by it.
+
+`append_group` commits many episodes the same way: one data file and one episodes-metadata file for all of
+them (lerobot's chunked layout, as compaction writes it), stats.json, info.json and tasks.parquet once, the
+data file last. Its cost does not depend on how many episodes the dataset holds: everything it needs about
+them (the last episode's file locations, the running statistics, info, the tasks) is kept in memory."""
 
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ from tasa_data.datasets.video import camera_specs_for, encode_episode_video
 
 if TYPE_CHECKING:
     import pandas as pd
+    import pyarrow as pa
     from lerobot.datasets.utils import DatasetInfo
 
 ROBOT_TYPE = "allegro_hand_v4"
@@ -33,6 +39,10 @@ ROBOT_TYPE = "allegro_hand_v4"
 #                   for the missing episode on the Hub and raises; check says so and names repair)
 #   data file       the commit point: N + 1 episodes, correct
 PUBLISH_ORDER = ("videos", "tasks.parquet", "episodes metadata", "stats.json", "info.json", "data file")
+
+# At most this many episodes share a group (and so an episodes-metadata file: about 15 kB a row with the default
+# hand's statistics, far below lerobot's data_files_size_in_mb).
+MAX_GROUP_EPISODES = 1000
 
 # The episodes-metadata columns that say where an episode's rows are (its videos add `video_columns`).
 _LOCATION_COLUMNS = (
@@ -111,6 +121,24 @@ def last_episode_row(root: Path, video_keys: Sequence[str] = ()) -> dict[str, An
     if table.num_rows == 0:
         return None
     return {k: table.column(k)[table.num_rows - 1].as_py() for k in columns}
+
+
+def _metadata_table(rows: Sequence[Mapping[str, Any]]) -> pa.Table:
+    """Episodes-metadata rows as the table `pa.Table.from_pydict` makes of their `tolist()` values (statistics as
+    lists of doubles, counts as lists of int64), built from the arrays without a Python float per value."""
+    import pyarrow as pa
+
+    columns: dict[str, pa.Array] = {}
+    for name in rows[0]:
+        values = [r[name] for r in rows]
+        if all(isinstance(v, np.ndarray) and v.ndim == 1 for v in values):
+            integer = all(np.issubdtype(v.dtype, np.integer) for v in values)
+            flat = np.concatenate(values).astype(np.int64 if integer else np.float64)
+            offsets = np.cumsum([0, *(len(v) for v in values)]).astype(np.int32)
+            columns[name] = pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat))
+        else:
+            columns[name] = pa.array([v.tolist() if isinstance(v, np.ndarray) else v for v in values])
+    return pa.Table.from_pydict(columns)
 
 
 class LeRobotAppender:
@@ -301,3 +329,172 @@ class LeRobotAppender:
         self.stats, self.tasks = stats, tasks
         self.last = {k: ep_dict[k] for k in location_columns(self.video_keys)}
         return episode_index
+
+    # ----- groups
+
+    def group_sizes(self, lengths: Sequence[int], frame_bytes: int) -> list[int]:
+        """How many of these episodes (in order) each group takes, so that a group's data file stays under the
+        dataset's data_files_size_in_mb (lerobot's rule; sizes estimated uncompressed, an upper bound)."""
+        from tasa_data.datasets.compact import MB, Limits
+
+        limit = Limits.of(self.info.to_dict()).data_mb * MB
+        sizes: list[int] = []
+        current = 0.0
+        for n in lengths:
+            size = float(n * frame_bytes)
+            if sizes and sizes[-1] < MAX_GROUP_EPISODES and current + size < limit:
+                sizes[-1] += 1
+                current += size
+            else:
+                sizes.append(1)
+                current = size
+        return sizes
+
+    def frame_bytes(self) -> int:
+        """Uncompressed bytes of one frame's row (every non-video feature)."""
+        total = 0
+        for ft in self.info.features.values():
+            if ft["dtype"] in ("video", "image", "string", "language"):
+                continue
+            total += np.dtype(ft["dtype"]).itemsize * int(np.prod(ft["shape"]))
+        return total
+
+    def append_group(self, episodes: Sequence[tuple[Mapping[str, NDArray[Any]], str]]) -> list[int]:
+        """Append these episodes (arrays of the dataset's features, task string) as one group: one data file
+        and one episodes-metadata file for all of them, committed by the data file's rename; their indices.
+
+        The caller sizes the group (`group_sizes`). A dataset with video features has no groups (each episode
+        has its own mp4s): call `append` per episode. When this raises the appender forgets the whole group.
+        """
+        if self.video_keys:
+            raise ValueError(f"{self.root}: a dataset with videos {self.video_keys} is appended episode by episode")
+        if not episodes:
+            return []
+        saved = copy.deepcopy(self.info)
+        try:
+            return self._append_group(episodes)
+        except BaseException:
+            self.info = saved
+            raise
+
+    def _group_table(self, buf: Mapping[str, NDArray[Any]], length: int) -> pa.Table:
+        """The group's rows as the table `datasets` would make of them (same schema and metadata), built with
+        pyarrow directly: `datasets.Dataset.from_dict` fingerprints its input, which costs more than the write."""
+        import datasets
+        import pyarrow as pa
+        from lerobot.datasets.feature_utils import get_hf_features_from_features
+
+        hf_features = get_hf_features_from_features(self.info.features)
+        schema = hf_features.arrow_schema
+        columns = []
+        for fld in schema:
+            arr = np.ascontiguousarray(buf[fld.name])
+            if pa.types.is_fixed_size_list(fld.type) and pa.types.is_primitive(fld.type.value_type):
+                values = pa.array(arr.reshape(-1), type=fld.type.value_type)
+                columns.append(pa.FixedSizeListArray.from_arrays(values, type=fld.type))
+            elif pa.types.is_primitive(fld.type):
+                columns.append(pa.array(arr.reshape(length), type=fld.type))
+            else:  # a feature of more than one axis (an extension type): leave it to datasets
+                ds = datasets.Dataset.from_dict({k: buf[k] for k in hf_features}, features=hf_features)
+                return ds.with_format("arrow")[:]
+        return pa.Table.from_arrays(columns, schema=schema)
+
+    def _append_group(self, episodes: Sequence[tuple[Mapping[str, NDArray[Any]], str]]) -> list[int]:
+        import pandas as pd
+        import pyarrow.parquet as pq
+        from lerobot.datasets.compute_stats import aggregate_stats
+        from lerobot.datasets.utils import DEFAULT_EPISODES_PATH, DEFAULT_TASKS_PATH, serialize_dict
+        from lerobot.utils.utils import flatten_dict
+
+        from tasa_data.datasets.batch import episodes_stats
+        from tasa_data.datasets.compact import write_data_file
+
+        root = self.root
+        features = self.info.features
+        first = int(self.info.total_episodes)
+        from_index = int(self.last["dataset_to_index"]) if self.last is not None else 0
+
+        tasks = self.tasks
+        new_strings = [t for t in dict.fromkeys(t for _, t in episodes) if tasks is None or t not in tasks.index]
+        if new_strings:  # rows added at the end, in order of first use: the frames already there keep theirs
+            start = 0 if tasks is None else len(tasks)
+            rows = pd.DataFrame(
+                {"task_index": list(range(start, start + len(new_strings)))},
+                index=pd.Index(new_strings, name="task"),
+            )
+            tasks = rows if tasks is None else pd.concat([tasks, rows])
+        assert tasks is not None
+
+        dc, df, mc, mf = self._next_location()
+        keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
+        bufs: list[dict[str, Any]] = []
+        lengths: list[int] = []
+        offset = from_index
+        for j, (frames, task_string) in enumerate(episodes):
+            length = int(next(iter(frames.values())).shape[0])
+            buf: dict[str, Any] = {}
+            for key in keys:
+                if key in frames:
+                    arr = np.asarray(frames[key], dtype=features[key]["dtype"])
+                    buf[key] = arr.reshape(length) if tuple(features[key]["shape"]) == (1,) else arr
+            buf["timestamp"] = (np.arange(length) / self.info.fps).astype(np.float32)
+            buf["frame_index"] = np.arange(length, dtype=np.int64)
+            buf["episode_index"] = np.full(length, first + j, dtype=np.int64)
+            buf["index"] = np.arange(offset, offset + length, dtype=np.int64)
+            buf["task_index"] = np.full(length, int(tasks.loc[task_string].task_index), dtype=np.int64)
+            bufs.append(buf)
+            lengths.append(length)
+            offset += length
+        ep_stats_list = episodes_stats(bufs, features)  # lerobot's per-episode statistics, all at once
+        ep_dicts: list[dict[str, Any]] = []
+        offset = from_index
+        for j, ((_, task_string), length, stats) in enumerate(zip(episodes, lengths, ep_stats_list, strict=True)):
+            ep_dict: dict[str, Any] = {
+                "episode_index": first + j,
+                "tasks": [task_string],
+                "length": length,
+                "data/chunk_index": dc,
+                "data/file_index": df,
+                "dataset_from_index": offset,
+                "dataset_to_index": offset + length,
+            }
+            ep_dict.update(flatten_dict({"stats": stats}))
+            ep_dict["meta/episodes/chunk_index"] = mc
+            ep_dict["meta/episodes/file_index"] = mf
+            ep_dicts.append(ep_dict)
+            offset += length
+
+        total = offset - from_index
+        table = self._group_table({k: np.concatenate([b[k] for b in bufs]) for k in bufs[0]}, total)
+        data_path = root / self.info.data_path.format(chunk_index=dc, file_index=df)
+        data_tmp = durable.staging_path(root, data_path)
+        starts = np.cumsum([0, *lengths[:-1]])
+        # Row groups of whole episodes, as compaction writes them (few large ones read fastest).
+        write_data_file(data_tmp, [table.slice(int(a), n) for a, n in zip(starts, lengths, strict=True)])
+
+        # PUBLISH_ORDER, as for one episode: rows beyond info.json's total_episodes are ignored by stock lerobot,
+        # and the data file (the commit point) comes last.
+        if new_strings:
+            tasks_path = root / DEFAULT_TASKS_PATH
+            tmp = durable.staging_path(root, tasks_path)
+            tasks.to_parquet(tmp)
+            durable.publish(tmp, tasks_path)
+
+        meta_path = root / DEFAULT_EPISODES_PATH.format(chunk_index=mc, file_index=mf)
+        tmp = durable.staging_path(root, meta_path)
+        pq.write_table(_metadata_table(ep_dicts), tmp, compression="snappy", use_dictionary=True)
+        durable.publish(tmp, meta_path)
+
+        # Incremental: the dataset's statistics so far aggregated with the group's, never recomputed.
+        stats = aggregate_stats([self.stats, *ep_stats_list] if self.stats is not None else ep_stats_list)
+        durable.atomic_write_json(root, root / "meta" / "stats.json", serialize_dict(stats))
+        self.info.total_episodes += len(episodes)
+        self.info.total_frames += total
+        self.info.total_tasks = len(tasks)
+        self.info.splits = {"train": f"0:{self.info.total_episodes}"}
+        durable.atomic_write_json(root, root / "meta" / "info.json", self.info.to_dict())
+        durable.publish(data_tmp, data_path)  # commit point: the whole group is part of the dataset
+
+        self.stats, self.tasks = stats, tasks
+        self.last = {k: ep_dicts[-1][k] for k in location_columns(self.video_keys)}
+        return list(range(first, first + len(episodes)))

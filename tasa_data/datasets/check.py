@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tasa_data.datasets import sidecar
+from tasa_data.datasets import journal, sidecar
 from tasa_data.datasets.stock_view import crash_state_problems
 from tasa_data.datasets.tasks import UnknownConditionError, get_task
 from tasa_data.hand import DEFAULT_PROFILE, TIMING_STREAMS, HandProfile, timing_key
@@ -83,6 +83,7 @@ def check_dataset(root: str | Path, repo_id: str | None = None) -> CheckReport:
     journal_dir = root / sidecar.JOURNAL_DIR
     pending = sorted(journal_dir.glob("episode_*.npz")) if journal_dir.is_dir() else []
     journaled = {int(p.stem.split("_")[-1]) for p in pending if p.stem.split("_")[-1].isdigit()}
+    journaled |= {i for first, count, _ in journal.pending_groups(root) for i in range(first, first + count)}
     if pending:  # the committed episodes load correctly; the journaled one is not in the dataset yet
         report.warnings.append(
             f"{len(pending)} journaled episode(s) not yet completed in the dataset (a recorder was killed, or is "

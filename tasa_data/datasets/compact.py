@@ -65,7 +65,7 @@ STEPS = ("compact-linked", "compact-data", "compact-videos", "compact-metadata",
 # Frames compared between the old and the new dataset through stock LeRobotDataset (evenly spread, plus the
 # first and last frame of the first, middle and last episode).
 SAMPLED_FRAMES = 24
-_MB = 1024 * 1024  # lerobot's get_file_size_in_mb divides by 1024**2
+MB = 1024 * 1024  # lerobot's get_file_size_in_mb divides by 1024**2
 # Row groups of a compacted data file hold whole episodes, at least this many frames each (the last one fewer).
 # lerobot's writer leaves one row group per episode; nothing in lerobot reads by row group, and few large row
 # groups decode several times faster than many small ones (the figures in docs/datasets.md).
@@ -248,7 +248,7 @@ def _plan_videos(
                 raise DatasetEditError(f"{root}: the episodes of video file {loc} of {key} are not consecutive")
             order.append(loc)
     sizes = [_video_path(root, info, key, loc).stat().st_size for loc in order]
-    new_locs = _group(sizes, limits.video_mb * _MB, limits.chunks_size)
+    new_locs = _group(sizes, limits.video_mb * MB, limits.chunks_size)
     new_of: dict[Location, Location] = dict(zip(order, new_locs, strict=True))
     offset_of: dict[Location, float] = {}
     for positions in _by_file(new_locs).values():
@@ -278,9 +278,9 @@ def plan_compaction(root: str | Path, table: pa.Table | None = None) -> Plan:
     old_data = _locations(table, "data")
     old_meta = _locations(table, "meta/episodes")
     sizes, per_file = _episode_data_sizes(root, info, old_data[0], lengths)
-    data = _group(sizes, limits.data_mb * _MB, limits.chunks_size, per_file)
+    data = _group(sizes, limits.data_mb * MB, limits.chunks_size, per_file)
     row_bytes = table.nbytes / max(1, table.num_rows)  # logical size: the same in either layout
-    meta = _group([row_bytes] * table.num_rows, limits.data_mb * _MB, limits.chunks_size)
+    meta = _group([row_bytes] * table.num_rows, limits.data_mb * MB, limits.chunks_size)
     video_keys = [
         k for k, ft in info.get("features", {}).items() if isinstance(ft, dict) and ft.get("dtype") == "video"
     ]
@@ -356,10 +356,10 @@ def _write_data(src: Path, dst: Path, info: dict[str, Any], plan: Plan, table: p
         if old_files.get(loc) == positions and all(plan.old_data[p] == loc for p in positions):
             _link_or_copy(src / info["data_path"].format(chunk_index=loc[0], file_index=loc[1]), path)
             continue
-        _write_data_file(path, [episode_rows(p) for p in positions])
+        write_data_file(path, [episode_rows(p) for p in positions])
 
 
-def _write_data_file(path: Path, episodes: list[pa.Table]) -> None:
+def write_data_file(path: Path, episodes: list[pa.Table]) -> None:
     """One data file of whole episodes, in row groups of at least ROW_GROUP_FRAMES frames (the last fewer)."""
     import pyarrow as pa
     import pyarrow.parquet as pq

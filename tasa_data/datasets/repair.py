@@ -24,9 +24,18 @@ from tasa_data.datasets.appender import (
     read_tasks,
 )
 from tasa_data.datasets.errors import DatasetBusyError, DatasetWriterError
-from tasa_data.datasets.journal import JournalEntry, finish_episode, pending_journals
+from tasa_data.datasets.journal import (
+    JournalEntry,
+    JournalGroup,
+    finish_episode,
+    finish_group,
+    pending_groups,
+    pending_journals,
+)
 from tasa_data.datasets.sidecar import EpisodeRecord
 from tasa_data.datasets.video import camera_specs_for, info_video_keys, video_files, video_path
+
+_GROUP_NAME = re.compile(r"^episode_\d{6,}_to_\d{6,}\.npz$")
 
 
 @dataclass
@@ -97,6 +106,7 @@ def _committed_episodes(root: Path, report: RepairReport) -> list[dict[str, Any]
     rows: list[dict[str, Any]] = []
     broken = False
     video_keys = info_video_keys(root)
+    data_rows: dict[Path, int] = {}  # a data file of a group or a compacted one holds many episodes: read once
     for path in episode_meta_files(root):
         if broken:
             _quarantine(root, path, report)
@@ -117,7 +127,9 @@ def _committed_episodes(root: Path, report: RepairReport) -> list[dict[str, Any]
                     root / "data" / f"chunk-{r['data/chunk_index']:03d}" / f"file-{r['data/file_index']:03d}.parquet"
                 )
                 try:
-                    n = pq.read_metadata(dpath).num_rows
+                    if dpath not in data_rows:
+                        data_rows[dpath] = pq.read_metadata(dpath).num_rows
+                    n = data_rows[dpath]
                 except Exception:
                     ok = False
                     break
@@ -284,25 +296,41 @@ def repair_locked(root: Path) -> RepairReport:
         report.metadata_rebuilt = True
     records = _repair_sidecar(root, len(rows), report)
 
-    journals = pending_journals(root)
+    # Single episodes and groups, in episode order; a group is replayed or finished whole.
+    journals: list[tuple[int, int, Path]] = [(i, 1, p) for i, p in pending_journals(root)]
+    journals = sorted(journals + pending_groups(root))
     appender = None
     n = len(rows)
-    for index, path in journals:
+    for index, count, path in journals:
+        group = _GROUP_NAME.match(path.name) is not None
         try:
-            entry = JournalEntry.load(path)
+            entries = JournalGroup.load(path).entries if group else [JournalEntry.load(path)]
         except Exception as e:  # a journal is only renamed into place whole, so this is outside damage
             report.notes.append(f"journal {path.name} unreadable ({type(e).__name__}: {e})")
             _quarantine(root, path, report)
             continue
-        if index < n:
-            finish_episode(root, entry, have_record=index in records)
-            report.completed.append(index)
+        indices = list(range(index, index + count))
+        if index + count <= n:  # committed before the kill: finish its sidecar step
+            if group:
+                finish_group(root, JournalGroup(entries), have_records=set(records))
+            else:
+                finish_episode(root, entries[0], have_record=index in records)
+            report.completed.extend(indices)
         elif index == n:
             appender = appender or LeRobotAppender(root)
-            appender.append(entry.frames, entry.task_string)
-            finish_episode(root, entry, have_record=False)
-            report.replayed.append(index)
-            n += 1
+            if group:
+                appender.append_group([(e.frames, e.task_string) for e in entries])
+                finish_group(root, JournalGroup(entries))
+            else:
+                appender.append(entries[0].frames, entries[0].task_string)
+                finish_episode(root, entries[0], have_record=False)
+            report.replayed.extend(indices)
+            n += count
+        elif index < n:  # a group is committed by one rename: only outside damage splits it
+            report.notes.append(
+                f"journal {path.name}: episodes {index}..{n - 1} are committed, the rest not; kept in quarantine"
+            )
+            _quarantine(root, path, report)
         else:
             report.notes.append(f"journal {path.name} skips episodes {n}..{index - 1}; kept in quarantine")
             _quarantine(root, path, report)

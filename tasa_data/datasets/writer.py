@@ -12,6 +12,11 @@ recorder loses the whole session. This writer never leaves the dataset in that s
    order every prefix loads correctly with stock lerobot or is refused by it;
 3. the ground truth and the sidecar record are saved, and the journal file is removed (`journal.py`).
 
+`write_episodes` does the same for many finished episodes at once (`tasa-sim generate`): each group
+of them that fits one data file gets one journal file, one data file and one episodes-metadata file, and one
+update of stats.json and info.json (`LeRobotAppender.append_group`, `batch.py`), so a short episode no longer
+pays the fixed cost of a commit. The recorder keeps one durable commit per episode.
+
 A camera's frames (a `video` feature) travel raw in the journal; in step 2 they are encoded with lerobot's
 `StreamingVideoEncoder` into `videos/<key>/chunk-XXX/file-XXX.mp4` (one file per episode, `video.py`), which
 is fsynced and renamed into place before anything names it. A kill before the commit leaves an mp4 no
@@ -35,7 +40,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +53,7 @@ from tasa_data.datasets import sidecar, video
 from tasa_data.datasets.appender import LeRobotAppender, create_info
 from tasa_data.datasets.durable import writer_lock
 from tasa_data.datasets.errors import DatasetWriterError
-from tasa_data.datasets.journal import JournalEntry, finish_episode
+from tasa_data.datasets.journal import JournalEntry, JournalGroup, finish_episode, finish_group
 from tasa_data.datasets.repair import RepairReport, finish_interrupted_edit, repair_locked
 from tasa_data.datasets.sidecar import CameraSpec, EpisodeRecord
 from tasa_data.datasets.tasks import get_task
@@ -304,15 +309,14 @@ class DatasetWriter:
             raise ValueError("an episode needs at least one frame")
         return out, task_string, int(length)
 
-    def write_episode(
+    def _entry(
         self,
         frames: Mapping[str, Any],
         record: EpisodeRecord,
-        ground_truth: Mapping[str, NDArray[Any]] | None = None,
-    ) -> int:
-        """Append one finished episode; when this returns it is on disk, in the dataset and in the sidecar."""
-        if self._appender is None:
-            raise DatasetWriterError(f"dataset writer for {self.root} is not open: call open() first")
+        ground_truth: Mapping[str, NDArray[Any]] | None,
+        index: int,
+    ) -> JournalEntry:
+        """The checked episode as journal entry `index` (its record completed with index, split, length, rig)."""
         arrays, task_string, length = self.validate_frames(frames)
         gt = {}
         for k, v in (ground_truth or {}).items():
@@ -326,8 +330,6 @@ class DatasetWriter:
             record.condition = self.task.validate(record.condition)
         except ValueError as e:
             raise ValueError(f"episode record for task {self.task.name!r}: {e}") from None
-        t0 = time.perf_counter()
-        index = self._appender.num_episodes
         record.episode_index = index
         # The split follows the catalogue (self-touch splits by episode index, which only the writer knows).
         record.split = self.task.split(record.condition, index)
@@ -336,13 +338,64 @@ class DatasetWriter:
         if not record.recorded_at:
             record.recorded_at = _now_iso()
         record.validate()
-        entry = JournalEntry(index, arrays, task_string, record, gt)
+        return JournalEntry(index, arrays, task_string, record, gt)
+
+    def write_episode(
+        self,
+        frames: Mapping[str, Any],
+        record: EpisodeRecord,
+        ground_truth: Mapping[str, NDArray[Any]] | None = None,
+    ) -> int:
+        """Append one finished episode; when this returns it is on disk, in the dataset and in the sidecar."""
+        appender = self._open_appender()
+        entry = self._entry(frames, record, ground_truth, appender.num_episodes)
+        t0 = time.perf_counter()
+        index = entry.episode_index
         entry.save(self.root)  # durable from here: a kill now is replayed by repair on the next start
-        self._appender.append(arrays, task_string)
+        appender.append(entry.frames, entry.task_string)
         finish_episode(self.root, entry, have_record=False)
         self.commit_seconds.append(time.perf_counter() - t0)
-        log.info("saved episode %d (%d frames) in %.2f s", index, length, self.commit_seconds[-1])
+        log.info("saved episode %d (%d frames) in %.2f s", index, entry.record.length, self.commit_seconds[-1])
         return index
+
+    def write_episodes(
+        self, episodes: Iterable[tuple[Mapping[str, Any], EpisodeRecord, Mapping[str, NDArray[Any]] | None]]
+    ) -> list[int]:
+        """Append many finished episodes (frames, record, ground truth) as few group commits; their indices.
+
+        For writers that have whole episodes at hand (generation; import and resample could): consecutive episodes that
+        fit one data file under the dataset's data_files_size_in_mb form a group with one journal file, one
+        data file and one episodes-metadata file, and stats.json and info.json are written once per group. A
+        group is committed by one rename (its data file), so after a kill repair replays or finishes each group
+        whole, never a part. Every episode is checked before anything is written: a bad one raises and writes
+        nothing. A dataset with cameras is written episode by episode (each episode's videos are its own files;
+        the episodes before a bad one are then written).
+        When this returns every episode is on disk, in the dataset and in the sidecar.
+        """
+        appender = self._open_appender()
+        items = list(episodes)
+        if self.cameras or appender.video_keys:
+            return [self.write_episode(frames, record, gt) for frames, record, gt in items]
+        first = appender.num_episodes
+        entries = [self._entry(f, r, gt, first + i) for i, (f, r, gt) in enumerate(items)]
+        sizes = appender.group_sizes([e.record.length or 0 for e in entries], appender.frame_bytes())
+        start = 0
+        for size in sizes:
+            t0 = time.perf_counter()
+            group = JournalGroup(entries[start : start + size])
+            group.save(self.root)  # durable from here: a kill now is replayed whole by repair
+            appender.append_group([(e.frames, e.task_string) for e in group.entries])
+            finish_group(self.root, group)
+            seconds = time.perf_counter() - t0
+            self.commit_seconds.extend([seconds / size] * size)
+            log.info("saved episodes %d..%d as one group in %.2f s", group.first, group.first + size - 1, seconds)
+            start += size
+        return [e.episode_index for e in entries]
+
+    def _open_appender(self) -> LeRobotAppender:
+        if self._appender is None:
+            raise DatasetWriterError(f"dataset writer for {self.root} is not open: call open() first")
+        return self._appender
 
 
 # ----------------------------------------------------------------------------------------------------------

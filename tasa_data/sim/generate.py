@@ -209,6 +209,9 @@ def write_dataset(
 ) -> dict[str, float]:
     """Generate and write a dataset through DatasetWriter; returns timings {generate_s, write_s, episodes}.
 
+    Each simulated batch is written with `DatasetWriter.write_episodes`: one group commit per batch (one data
+    file and one episodes-metadata file for its episodes), so writing costs little next to simulating.
+
     workers > 1 simulates chunks of `batch_size` episodes on that many processes (the writer stays in this
     one, in episode order); generate_s is then the wall time spent waiting for simulated chunks."""
     from tasa_data.datasets.sidecar import EpisodeRecord
@@ -242,6 +245,7 @@ def write_dataset(
             eps = futures[k].result() if pool is not None else generate_batch(*jobs[k])
             t1 = time.perf_counter()
             gen_s += t1 - t0
+            batch = []
             for j, ep in enumerate(eps):
                 index = first + start + j
                 frames: dict[str, Any] = {**ep.frames, "task": spec.task_string(ep.condition)}
@@ -258,7 +262,8 @@ def write_dataset(
                     extra={"preset": preset.name, "seed": ep.seed, **ep.extra},
                 )
                 gt = {k: v for k, v in ep.ground_truth.items() if k != "baseline"} if ground_truth else None
-                writer.write_episode(frames, record, ground_truth=gt)
+                batch.append((frames, record, gt))
+            writer.write_episodes(batch)  # the batch as one group commit (or a few, for big episodes)
             write_s += time.perf_counter() - t1
             log.info("wrote %d/%d episodes to %s", min(start + batch_size, len(plan)), len(plan), root)
     finally:
