@@ -158,7 +158,7 @@ def preview_main(cfg: PreviewConfig) -> int:
 
 
 def view_main(cfg: ViewConfig) -> int:
-    from tasa_data.sim.generate import _self_touch_driver, expert_driver
+    from tasa_data.sim.generate import expert_driver, self_touch_driver
     from tasa_data.sim.viewer import NoDisplayError, display_problem, launch, run_view
     from tasa_data.sim.world import World
 
@@ -173,7 +173,7 @@ def view_main(cfg: ViewConfig) -> int:
     cond = spec.validate(cfg.condition or next(c for c in spec.conditions() if spec.split(c) == "train"))
     duration = (cfg.steps or spec.episode_steps) / 10.0
     world = World(1, get_profile(cfg.profile), cfg.preset, seeds=[cfg.seed], task=cfg.task, conditions=[cond])
-    command = expert_driver(world, dart=cfg.dart) if world.has_objects else _self_touch_driver(world, duration)
+    command = expert_driver(world, dart=cfg.dart) if world.has_objects else self_touch_driver(world, duration)
     try:
         viewer = launch(world)
     except NoDisplayError as e:

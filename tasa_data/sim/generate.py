@@ -49,7 +49,7 @@ def generator_params():
     return dataclasses.replace(DEFAULT_PARAMS, timestep_s=GENERATOR_TIMESTEP_S)
 
 
-def _self_touch_driver(world: World, duration_s: float) -> CommandFn:
+def self_touch_driver(world: World, duration_s: float) -> CommandFn:
     """The simulated operator's planned self-touch trajectories for every episode, as a command function."""
     ops = [Operator(world.profile, world.preset, rng) for rng in world.rngs["operator"]]
     traj = np.stack([op.plan(duration_s) for op in ops])  # (B, K, n)
@@ -140,7 +140,7 @@ def generate_batch(
     duration = steps / fps
     world = World(B, profile, preset, seeds=list(seeds), task=task, conditions=conds, params=generator_params())
     if not world.has_objects:
-        command = _self_touch_driver(world, duration)
+        command = self_touch_driver(world, duration)
     else:
         command = expert_driver(world, dart=dart)  # the worlds are gripped and settled at construction
     rec = simulate(world, command, steps, fps, labelled=world.has_objects)
