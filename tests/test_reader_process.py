@@ -223,3 +223,19 @@ def test_the_thread_readers_stay_available():
         assert rig.board is not None and rig.board.read("leader") is not None
     with pytest.raises(ValueError, match="reader_isolation"):
         RigConfig(reader_isolation="threads")
+
+
+def test_a_reply_that_cannot_cross_the_pipe_comes_back_as_a_typed_error():
+    """A reader (or the sim-world process) asked for a value holding a lambda answers with an error, not death."""
+    from multiprocessing import Pipe
+
+    from tasa_data.drivers.errors import DriverError
+    from tasa_data.drivers.reader_process import _send_reply
+
+    mine, theirs = Pipe()
+    _send_reply(theirs, ("ok", {"predicate": lambda c: True}))
+    status, err = mine.recv()
+    assert status == "failed" and isinstance(err, DriverError)
+    assert "cannot be sent to the recorder's process" in str(err)
+    _send_reply(theirs, ("ok", [1, 2]))  # and the next reply goes through as before
+    assert mine.recv() == ("ok", [1, 2])

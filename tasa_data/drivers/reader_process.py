@@ -237,7 +237,7 @@ def _child_main(conn: Connection) -> None:
                     finally:
                         os.close(fd)  # the mapping keeps the memory
                     continue
-                conn.send(_serve(host, req))
+                _send_reply(conn, _serve(host, req))
             host.update_status()
             if os.getppid() != parent_pid:
                 log.error("the process that started this reader exited: stopping")
@@ -248,6 +248,20 @@ def _child_main(conn: Connection) -> None:
         with contextlib.suppress(Exception):
             host.stop()
         host.close_boards()
+
+
+def _send_reply(conn: Connection, reply: tuple[Any, ...]) -> None:
+    """Send a request's reply; one that cannot cross the pipe (e.g. a value holding a lambda) is sent as a
+    failed request naming why, so the caller gets a typed error and this process keeps serving."""
+    from multiprocessing.reduction import ForkingPickler
+
+    try:
+        data = ForkingPickler.dumps(reply)
+    except Exception as e:
+        data = ForkingPickler.dumps(
+            ("failed", DriverError(f"the reply cannot be sent to the recorder's process: {type(e).__name__}: {e}"))
+        )
+    conn.send_bytes(data)  # the caller's recv() unpickles it as it would a send()
 
 
 def _serve(host: ReaderHost, req: tuple[Any, ...]) -> tuple[Any, ...]:
