@@ -141,6 +141,35 @@ def _metadata_table(rows: Sequence[Mapping[str, Any]]) -> pa.Table:
     return pa.Table.from_pydict(columns)
 
 
+def episode_row(
+    episode_index: int,
+    task_string: str,
+    length: int,
+    data_loc: tuple[int, int],
+    from_index: int,
+    stats: Mapping[str, Any],
+    meta_loc: tuple[int, int],
+    video_meta: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """One episodes-metadata row, in the column order and value types lerobot's own writer produces."""
+    from lerobot.utils.utils import flatten_dict
+
+    row: dict[str, Any] = {
+        "episode_index": episode_index,
+        "tasks": [task_string],
+        "length": length,
+        "data/chunk_index": data_loc[0],
+        "data/file_index": data_loc[1],
+        "dataset_from_index": from_index,
+        "dataset_to_index": from_index + length,
+        **(video_meta or {}),
+    }
+    row.update(flatten_dict({"stats": stats}))
+    row["meta/episodes/chunk_index"] = meta_loc[0]
+    row["meta/episodes/file_index"] = meta_loc[1]
+    return row
+
+
 class LeRobotAppender:
     """Appends whole episodes to a local LeRobot v3.0 dataset so that it loads after every append.
 
@@ -240,7 +269,6 @@ class LeRobotAppender:
         from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
         from lerobot.datasets.feature_utils import get_hf_features_from_features
         from lerobot.datasets.utils import DEFAULT_EPISODES_PATH, DEFAULT_TASKS_PATH, serialize_dict
-        from lerobot.utils.utils import flatten_dict
 
         root = self.root
         features = self.info.features
@@ -296,19 +324,7 @@ class LeRobotAppender:
 
         # The episodes-metadata row, in the column order and value types lerobot's own writer produces. Stock
         # lerobot ignores a row beyond info.json's total_episodes.
-        ep_dict: dict[str, Any] = {
-            "episode_index": episode_index,
-            "tasks": [task_string],
-            "length": length,
-            "data/chunk_index": dc,
-            "data/file_index": df,
-            "dataset_from_index": from_index,
-            "dataset_to_index": from_index + length,
-            **video_meta,
-        }
-        ep_dict.update(flatten_dict({"stats": ep_stats}))
-        ep_dict["meta/episodes/chunk_index"] = mc
-        ep_dict["meta/episodes/file_index"] = mf
+        ep_dict = episode_row(episode_index, task_string, length, (dc, df), from_index, ep_stats, (mc, mf), video_meta)
         columns = {k: [v.tolist() if isinstance(v, np.ndarray) else v] for k, v in ep_dict.items()}
         meta_path = root / DEFAULT_EPISODES_PATH.format(chunk_index=mc, file_index=mf)
         tmp = durable.staging_path(root, meta_path)
@@ -404,7 +420,6 @@ class LeRobotAppender:
         import pyarrow.parquet as pq
         from lerobot.datasets.compute_stats import aggregate_stats
         from lerobot.datasets.utils import DEFAULT_EPISODES_PATH, DEFAULT_TASKS_PATH, serialize_dict
-        from lerobot.utils.utils import flatten_dict
 
         from tasa_data.datasets.batch import episodes_stats
         from tasa_data.datasets.compact import write_data_file
@@ -449,19 +464,7 @@ class LeRobotAppender:
         ep_dicts: list[dict[str, Any]] = []
         offset = from_index
         for j, ((_, task_string), length, stats) in enumerate(zip(episodes, lengths, ep_stats_list, strict=True)):
-            ep_dict: dict[str, Any] = {
-                "episode_index": first + j,
-                "tasks": [task_string],
-                "length": length,
-                "data/chunk_index": dc,
-                "data/file_index": df,
-                "dataset_from_index": offset,
-                "dataset_to_index": offset + length,
-            }
-            ep_dict.update(flatten_dict({"stats": stats}))
-            ep_dict["meta/episodes/chunk_index"] = mc
-            ep_dict["meta/episodes/file_index"] = mf
-            ep_dicts.append(ep_dict)
+            ep_dicts.append(episode_row(first + j, task_string, length, (dc, df), offset, stats, (mc, mf)))
             offset += length
 
         total = offset - from_index
