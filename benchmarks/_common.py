@@ -20,7 +20,11 @@ def parse_args(description: str, extra: Callable[[argparse.ArgumentParser], None
     ap.add_argument("--json", default=os.environ.get("TASA_BENCH_JSON"), help="append figures to this file")
     if extra is not None:
         extra(ap)
-    return ap.parse_args()
+    args = ap.parse_args()
+    from tasa_data.log import setup_logging
+
+    setup_logging("WARNING")  # the figures, not library chatter (lerobot's torchcodec traceback: one line)
+    return args
 
 
 def report(bench: str, figures: list[tuple[str, float | int | str, str, str]], json_path: str | None) -> None:

@@ -96,6 +96,8 @@ class _Evil:
 def test_import_converts_with_baseline_and_joint_subset(lab, imported):
     ds = load_stock(imported)
     assert ds.meta.total_episodes == 3 and ds.meta.total_frames == 38
+    # Written as one group commit (DatasetWriter.write_episodes): one data file for the three episodes.
+    assert len(list((imported / "data").rglob("*.parquet"))) == 1
     recs = sidecar.read_episodes(imported)
     assert [r.condition for r in recs] == [{"diameter": 0.7, "angle": -20}] * 2 + [{"diameter": 0.9, "angle": 0}]
     assert [r.split for r in recs] == ["train", "train", "test"]

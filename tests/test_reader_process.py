@@ -1,6 +1,6 @@
-"""Device readers in processes of their own (drivers/reader_process.py): the XELA client and the leader's sync-read
-loop keep the in-process drivers' interface, publish into the recorder's board from their process, fault the
-episode with the device named when killed, and exit when orphaned."""
+"""Device readers in processes of their own (drivers/reader_process.py): the XELA client, the camera and the
+leader's sync-read loop keep the in-process drivers' interface, publish into the recorder's board from their
+process, fault the episode with the device named when killed, and exit when orphaned."""
 
 from __future__ import annotations
 
@@ -27,10 +27,11 @@ from tasa_data.drivers.xela.config import XelaConfig
 from tasa_data.drivers.xela.driver import XelaStream
 from tasa_data.drivers.xela.process import XelaStreamProcess
 from tasa_data.hand import DEFAULT_PROFILE
+from tasa_data.recorders.camera import CameraConfig
 from tasa_data.recorders.control import HeadlessControl
 from tasa_data.recorders.fake_devices import fake_leader_calibration
 from tasa_data.recorders.rig import Rig
-from tasa_data.recorders.rig_config import RigConfig
+from tasa_data.recorders.rig_config import CameraDevice, RigConfig
 from tasa_data.recorders.session import RecordingSession, SessionSettings
 
 PROFILE = DEFAULT_PROFILE
@@ -148,9 +149,15 @@ def test_a_killed_reader_is_an_error_naming_the_device():
         assert not stream.connected and stream.health()["error"] == str(err)
 
 
-@pytest.mark.parametrize(("device", "named"), [("xela", "XELA stream"), ("leader", "Dynamixel leader")])
+@pytest.mark.parametrize(
+    ("device", "named"),
+    [("xela", "XELA stream"), ("leader", "Dynamixel leader"), ("camera", 'camera-reader process for the camera "')],
+)
 def test_a_killed_reader_process_faults_the_episode_with_the_device_named(tmp_path, device, named, host_floor):
-    rig = Rig(RigConfig().with_backend("fake"), task="pencil", condition=PENCIL).connect()
+    cfg = RigConfig()
+    if device == "camera":
+        cfg.camera = CameraDevice(config=CameraConfig(width=160, height=120))
+    rig = Rig(cfg.with_backend("fake"), task="pencil", condition=PENCIL).connect()
     try:
         pid = getattr(rig, device).reader_pid
         assert pid is not None
@@ -158,7 +165,8 @@ def test_a_killed_reader_process_faults_the_episode_with_the_device_named(tmp_pa
             episodes=1, episode_frames=200, baseline_s=0.2, fault_after_s=0.3, max_faults=1, quality=open_gate()
         )
         control = HeadlessControl(printer=lambda m: None)
-        with AsyncEpisodeWriter(DatasetWriter(tmp_path / "ds", "pencil", rig="fake")) as aw:
+        writer = DatasetWriter(tmp_path / "ds", "pencil", rig="fake", cameras=rig.camera_specs())
+        with AsyncEpisodeWriter(writer) as aw:
             session = RecordingSession(rig, aw, get_task("pencil"), PENCIL, settings, control)
 
             def kill_at_tick_3() -> None:

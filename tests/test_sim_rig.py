@@ -131,6 +131,14 @@ def test_the_sim_process_serves_the_drivers_and_the_ground_truth_across_the_boun
             sample = _wait(xela.latest)
             assert sample.values.shape == P.tactile_shape
             assert rig.allegro.streaming is True  # the fake, reached in its process
+        # Fault injection (reliability/faults.py, xela_kill) stops and restarts the fake XELA server in its process;
+        # the fluent start() does not try to send the server itself back over the pipe.
+        port = int(rig.xela.url.rsplit(":", 1)[1])
+        rig.xela.stop()
+        rig.xela.port = port
+        assert rig.xela.start() is None
+        with XelaStream(rig.xela_config()) as xela:
+            assert _wait(xela.latest).values.shape == P.tactile_shape
         # The ground truth crosses the boundary whole, and ground_truth_at picks the entry current at a past time.
         gt = rig.ground_truth()
         assert gt["self_force"].shape == (P.n_tactile,) and gt["contact"].shape == (P.n_tips,)

@@ -129,6 +129,12 @@ def read_frames(root: str | Path, episodes: Iterable[int] | None = None) -> list
     return out
 
 
+# Episodes handed to the writer at once by write_dataset: as few group commits as the data files allow, and a
+# bounded number of frames in memory.
+BATCH_EPISODES = 64
+BATCH_FRAMES = 200_000
+
+
 def write_dataset(
     root: Path,
     task: str,
@@ -137,7 +143,7 @@ def write_dataset(
     episodes: Iterable[tuple[EpisodeFrames, sidecar.EpisodeRecord]],
     dataset_info: dict[str, Any],
 ) -> Verification:
-    """Write a new dataset at `root` through the recorder's `DatasetWriter`, keeping the records as given.
+    """Write a new dataset at `root` through the recorder's `DatasetWriter` in group commits, keeping the records.
 
     The writer assigns episode indices 0, 1, ... and the catalogue's split and its own rig; the records'
     own split, rig and labels are put back afterwards (a relabelled split survives a resample or a round
@@ -149,18 +155,29 @@ def write_dataset(
     records: list[sidecar.EpisodeRecord] = []
     n_frames = 0
     writer = None
+    pending: list[tuple[EpisodeFrames, sidecar.EpisodeRecord, sidecar.EpisodeRecord]] = []
+
+    def flush() -> None:
+        assert writer is not None
+        items = [(f.frames(), r, f.ground_truth or None) for f, r, _ in pending]
+        for (f, _, wanted), index in zip(pending, writer.write_episodes(items), strict=True):
+            wanted.episode_index, wanted.length = index, f.length
+            records.append(wanted)
+        pending.clear()
+
     for frames, record in episodes:
         _check_frames(frames, features)
         if writer is None:
             rig = record.rig if record.rig in sidecar.RIGS else "import"
             writer = DatasetWriter(root, task, fps=fps, profile=profile, rig=rig).open()
-        wanted = sidecar.EpisodeRecord.from_obj(json.loads(record.to_json()))
-        index = writer.write_episode(frames.frames(), record, ground_truth=frames.ground_truth or None)
-        wanted.episode_index, wanted.length = index, frames.length
-        records.append(wanted)
+        pending.append((frames, record, sidecar.EpisodeRecord.from_obj(json.loads(record.to_json()))))
         n_frames += frames.length
+        if len(pending) >= BATCH_EPISODES or sum(f.length for f, _, _ in pending) >= BATCH_FRAMES:
+            flush()  # a few group commits per batch (DatasetWriter.write_episodes); the memory held stays bounded
     if writer is None:
         raise DatasetEditError("no episodes to write")
+    if pending:
+        flush()
     writer.close()
     sidecar.write_episodes(root, records)
     info = dict(sidecar.read_dataset_info(root))

@@ -363,7 +363,7 @@ class DatasetWriter:
     ) -> list[int]:
         """Append many finished episodes (frames, record, ground truth) as few group commits; their indices.
 
-        For writers that have whole episodes at hand (generation; import and resample could): consecutive episodes that
+        For writers that have whole episodes at hand (generation, import, resample): consecutive episodes that
         fit one data file under the dataset's data_files_size_in_mb form a group with one journal file, one
         data file and one episodes-metadata file, and stats.json and info.json are written once per group. A
         group is committed by one rename (its data file), so after a kill repair replays or finishes each group

@@ -159,7 +159,8 @@ class ReaderHost:
     def op_fake_call(self, name: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         if self.fake is None:
             raise DriverError("this reader process hosts no fake device")
-        return getattr(self.fake, name)(*args, **kwargs)
+        result = getattr(self.fake, name)(*args, **kwargs)
+        return None if result is self.fake else result  # a fluent method's `self` stays where it lives
 
 
 def _reply_error(e: BaseException) -> tuple[Any, ...]:

@@ -312,15 +312,9 @@ def _trial_results(
         for chunk in chunks:
             yield from run_trials(controller, chunk)
         return
-    import concurrent.futures
-    import multiprocessing
+    from tasa_data.workers import spawn_pool
 
-    pool = concurrent.futures.ProcessPoolExecutor(
-        min(workers, len(chunks)),
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_init_worker,
-        initargs=(runner, controller_factory),
-    )
+    pool = spawn_pool(min(workers, len(chunks)), _init_worker, (runner, controller_factory))
     try:
         futures = [pool.submit(_run_batch_in_worker, chunk) for chunk in chunks]
         for future in futures:

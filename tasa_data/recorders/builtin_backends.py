@@ -27,7 +27,7 @@ _FAKES = "tasa_data.recorders.fake_devices"
 
 
 def _readers_apart(ctx: RigContext) -> bool:
-    """Whether the leader and XELA readers run in processes of their own (RigConfig.reader_isolation)."""
+    """Whether the leader, XELA and camera readers run in processes of their own (RigConfig.reader_isolation)."""
     return ctx.reader_isolation == "process"
 
 
@@ -250,13 +250,24 @@ def _xela_sim(ctx: RigContext, cfg: XelaConfig):
 
 
 # ----- camera: lerobot's OpenCV camera, or the deterministic fake for both fake and sim rigs -----
+# With reader_isolation "process" the camera is read in a camera-reader process (recorders/camera_process.py).
 def _camera_real(ctx: RigContext, cfg: CameraConfig):
+    if _readers_apart(ctx):
+        from tasa_data.recorders.camera_process import OPENCV_CAMERA, CameraProcess
+
+        return CameraProcess(cfg, OPENCV_CAMERA)
     from tasa_data.recorders.camera import OpenCVCameraAdapter
 
     return OpenCVCameraAdapter(cfg)
 
 
 def _camera_fake(ctx: RigContext, cfg: CameraConfig):
+    if _readers_apart(ctx):
+        from tasa_data.recorders.camera_process import FAKE_CAMERA, CameraProcess
+
+        proc = CameraProcess(cfg, FAKE_CAMERA)
+        ctx.fakes["camera"] = proc.remote_fake()
+        return proc
     from tasa_data.recorders.camera import FakeCamera
 
     camera = FakeCamera(cfg)

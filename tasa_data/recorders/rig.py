@@ -168,7 +168,7 @@ class Rig:
         if not (
             publishes(self.leader)
             and publishes(self.xela)
-            and (self.camera is None or hasattr(self.camera, "add_frame_listener"))
+            and (self.camera is None or publishes(self.camera) or hasattr(self.camera, "add_frame_listener"))
         ):
             return
         board = self.board = SampleBoard(slots)
@@ -200,6 +200,10 @@ class Rig:
                 on_tactile(x)
         for c in specs:
             stream = c.stream
+            if hasattr(self.camera, "publish_into"):  # read in its own process: it checks the frame size there
+                self.camera.publish_into(board, stream)
+                self._published.append((self.camera, stream))
+                continue
 
             def on_frame(frame: Any, stream: str = stream, spec: CameraSpec = c) -> None:
                 if not board.publish(stream, frame.image, frame.timestamp_ns) and board.rejected[stream] == 1:

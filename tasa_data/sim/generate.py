@@ -231,12 +231,9 @@ def write_dataset(
     ]  # fmt: skip
     pool = None
     if workers > 1 and len(jobs) > 1:
-        import concurrent.futures
-        import multiprocessing
+        from tasa_data.workers import spawn_pool
 
-        pool = concurrent.futures.ProcessPoolExecutor(
-            min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")
-        )
+        pool = spawn_pool(min(workers, len(jobs)))
         futures = [pool.submit(generate_batch, *job) for job in jobs]
     try:
         first = writer.num_episodes

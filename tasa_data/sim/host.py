@@ -130,7 +130,10 @@ class SimHost(ReaderHost):
         setattr(self._part(part), name, value)
 
     def op_part_call(self, part: str, name: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
-        return getattr(self._part(part), name)(*args, **kwargs)
+        obj = self._part(part)
+        result = getattr(obj, name)(*args, **kwargs)
+        # A fluent method (`xela.start()` returns the server) cannot cross the pipe, and the caller has the part.
+        return None if result is obj else result
 
 
 class _RemotePart:
