@@ -116,6 +116,13 @@ def test_compile_uses_a_private_kernel_cache_unless_one_is_set(monkeypatch, tmp_
     assert fused_fcn.private_inductor_cache() == first  # one folder per process
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     assert fused_fcn.private_inductor_cache() == str(tmp_path)
+    # Inductor puts its shared default into the variable when it first needs a folder (cache_dir()): still private.
+    from torch._inductor.runtime.cache_dir_utils import cache_dir, default_cache_dir
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    assert cache_dir() == default_cache_dir() == os.environ["TORCHINDUCTOR_CACHE_DIR"]
+    assert fused_fcn.private_inductor_cache() == first
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == first
 
 
 def test_compile_without_a_cpp_compiler_is_a_training_error(monkeypatch, tmp_path):

@@ -279,6 +279,18 @@ class FusedFCNTrainer:
 _PRIVATE_CACHE: str | None = None
 
 
+def _inductor_default_cache() -> str:
+    """The shared folder inductor uses when TORCHINDUCTOR_CACHE_DIR is unset (/tmp/torchinductor_<user>)."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    except ImportError:  # another torch layout: the same rule, written out
+        import getpass
+        import re
+
+        return os.path.join(tempfile.gettempdir(), "torchinductor_" + re.sub(r'[\\/:*?"<>|]', "_", getpass.getuser()))
+    return default_cache_dir()
+
+
 def private_inductor_cache() -> str:
     """Point inductor's kernel cache at a folder of this process's own (removed at exit), unless the user set
     TORCHINDUCTOR_CACHE_DIR; returns the folder in use.
@@ -288,8 +300,11 @@ def private_inductor_cache() -> str:
     costs a fresh compile per process; set TORCHINDUCTOR_CACHE_DIR to reuse kernels across runs.
     """
     global _PRIVATE_CACHE
-    if os.environ.get("TORCHINDUCTOR_CACHE_DIR"):
-        return os.environ["TORCHINDUCTOR_CACHE_DIR"]
+    chosen = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    # Inductor writes its shared default into the variable the first time anything asks it for a folder: that
+    # value is no one's choice, and is replaced like an unset one.
+    if chosen and chosen != _inductor_default_cache():
+        return chosen
     if _PRIVATE_CACHE is None:
         _PRIVATE_CACHE = tempfile.mkdtemp(prefix="tasa-inductor-")
         atexit.register(shutil.rmtree, _PRIVATE_CACHE, True)
