@@ -205,12 +205,15 @@ class FusedFCNTrainer:
         about a minute for 8 steps on a loaded two-core CPU, longer for more; `run` falls back to eager if it fails).
 
         Kernels go to a cache private to this process unless TORCHINDUCTOR_CACHE_DIR is set (`private_inductor_cache`).
+        On CPU the graph's wrapper is C++ too (inductor's cpp_wrapper): the steps' many small kernel calls then skip
+        Python (measured 3.2x the plain loop against 2.8x with the Python wrapper, and a shorter build).
         """
         if self.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "c++")):
             raise RuntimeError("--compile=true on CPU needs a C++ compiler (g++ or c++ on PATH, or CXX): none found")
         private_inductor_cache()
         self._fused_adam = False
-        self._compiled = torch.compile(self._steps, dynamic=False)
+        options = {"cpp_wrapper": True} if self.device.type == "cpu" else None
+        self._compiled = torch.compile(self._steps, dynamic=False, options=options)
 
     def run(self, X: Tensor, Y: Tensor, idx: Tensor, generator: torch.Generator) -> Tensor:
         """Train on batches idx (steps, batch) of rows of X/Y; returns each step's loss.
