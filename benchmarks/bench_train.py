@@ -201,7 +201,7 @@ def main() -> int:
         ap.add_argument(
             "--compile-steps",
             type=int,
-            default=8,
+            default=25,
             help="also time tasa-train --compile=true with this --steps_per_call (0: skip; CPU only)",
         )
 

@@ -36,9 +36,9 @@ class CommonArgs:
     output_dir: str = ""
     # cpu, cuda, cuda:N or auto (a GPU when one is visible).
     device: str = "auto"
-    # torch.compile the training step (inductor; the first call compiles, about a minute for 8 steps per call on a
-    # loaded 2-core CPU, more for more; kernels cached per process unless TORCHINDUCTOR_CACHE_DIR is set; falls
-    # back to the eager step if the build fails). Phase 1 on CPU: --compile=true --steps_per_call=8.
+    # torch.compile the training step (inductor, C++ wrapper on CPU; the first call compiles: about 80 s for the
+    # default 25 steps per call on a 2-core CPU, 30 s for 8; kernels cached per process unless
+    # TORCHINDUCTOR_CACHE_DIR is set; falls back to the eager step if the build fails). Phase 1 on CPU, long runs.
     compile: bool = False
     # On CUDA: capture each phase's whole training step as one CUDA graph and replay it (false: eager steps).
     cuda_graph: bool = True
