@@ -212,8 +212,10 @@ class FusedFCNTrainer:
             raise RuntimeError("--compile=true on CPU needs a C++ compiler (g++ or c++ on PATH, or CXX): none found")
         private_inductor_cache()
         self._fused_adam = False
-        options = {"cpp_wrapper": True} if self.device.type == "cpu" else None
-        self._compiled = torch.compile(self._steps, dynamic=False, options=options)
+        if self.device.type == "cpu":
+            self._compiled = torch.compile(self._steps, dynamic=False, options={"cpp_wrapper": True})
+        else:
+            self._compiled = torch.compile(self._steps, dynamic=False)
 
     def run(self, X: Tensor, Y: Tensor, idx: Tensor, generator: torch.Generator) -> Tensor:
         """Train on batches idx (steps, batch) of rows of X/Y; returns each step's loss.
