@@ -21,6 +21,21 @@ def _wait(cond, timeout=10.0, step=0.02):
     raise AssertionError("condition not met in time")
 
 
+def _wait_simulated(rig, cond, sim_budget_s: float = 10.0, wall_cap_s: float = 180.0):
+    """cond() within `sim_budget_s` of the world's simulated time: a busy host slows the world, which only makes
+    the wait longer; the wall-clock cap catches a world that stopped."""
+    start, cap = rig.stats()["sim_s"], time.monotonic() + wall_cap_s
+    while time.monotonic() < cap:
+        v = cond()
+        if v:
+            return v
+        if rig.stats()["sim_s"] - start > sim_budget_s:
+            break
+        time.sleep(0.02)
+    sim = rig.stats()["sim_s"] - start
+    raise AssertionError(f"condition not met within {sim:.1f} s of simulated time (wall cap {wall_cap_s:g} s)")
+
+
 @pytest.mark.e2e
 def test_real_drivers_run_against_the_simulated_rig():
     from tasa_data.drivers.allegro.driver import AllegroHand
@@ -72,7 +87,7 @@ def test_real_drivers_run_against_the_simulated_rig():
 @pytest.mark.e2e
 def test_object_rig_reports_success_and_resets():
     with SimRig(task="coin", condition={"coin": "1yen", "slot": "right"}, seed=2) as rig:
-        _wait(lambda: rig.ground_truth()["external_contact"].all(), timeout=10.0)
+        _wait_simulated(rig, lambda: rig.ground_truth()["external_contact"].all())
         assert rig.success() is False
         rig.reset_episode(seed=9)
         assert rig.seed == 9 and rig.success() is False
