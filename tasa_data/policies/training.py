@@ -380,7 +380,8 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         gen.set_state(tensors["generator"])
         epoch0, history = int(progress["epoch"]), list(progress["history"])
         log.info("resumed from %s at epoch %d", resume_from, epoch0)
-    K = max(1, opts.steps_per_call)
+    # At most one epoch per call: a call longer than the epoch would only ever run its eager tail (below).
+    K = max(1, min(opts.steps_per_call, steps_per_epoch))
     graphed = opts.cuda_graph and trainer.use_cuda_graph(K, B)
     if graphed:
         log.info("phase 1 step: %d fused steps of batch %d captured as one CUDA graph", K, B)
