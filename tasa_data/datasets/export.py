@@ -156,6 +156,7 @@ def write_dataset(
     n_frames = 0
     writer = None
     pending: list[tuple[EpisodeFrames, sidecar.EpisodeRecord, sidecar.EpisodeRecord]] = []
+    pending_frames = 0
 
     def flush() -> None:
         assert writer is not None
@@ -171,9 +172,11 @@ def write_dataset(
             rig = record.rig if record.rig in sidecar.RIGS else "import"
             writer = DatasetWriter(root, task, fps=fps, profile=profile, rig=rig).open()
         pending.append((frames, record, sidecar.EpisodeRecord.from_obj(json.loads(record.to_json()))))
+        pending_frames += frames.length
         n_frames += frames.length
-        if len(pending) >= BATCH_EPISODES or sum(f.length for f, _, _ in pending) >= BATCH_FRAMES:
+        if len(pending) >= BATCH_EPISODES or pending_frames >= BATCH_FRAMES:
             flush()  # a few group commits per batch (DatasetWriter.write_episodes); the memory held stays bounded
+            pending_frames = 0
     if writer is None:
         raise DatasetEditError("no episodes to write")
     if pending:

@@ -418,6 +418,20 @@ class ReaderProcess:
         board.read_into(STATUS_SLOT.name, self._status)
         return bool(self._status[0]), bool(self._status[1])
 
+    def failure(self) -> BaseException | None:
+        """The child's death (named, as `error_cls`), or the fatal error its host flagged in shared memory (fetched
+        only then); None while it runs without one. A proxy's `error()` keeps the first it sees."""
+        code = self.exit_code()
+        if code is not None:
+            return self.error_cls(self.death_message(code))
+        if not self.status()[0]:
+            return None
+        try:
+            error: BaseException | None = self.request("error")
+        except self.error_cls as e:
+            error = e
+        return error
+
     def death_message(self, code: int | None) -> str:
         how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
         return (

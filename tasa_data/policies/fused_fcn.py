@@ -286,13 +286,8 @@ _PRIVATE_CACHE: str | None = None
 
 def _inductor_default_cache() -> str:
     """The shared folder inductor uses when TORCHINDUCTOR_CACHE_DIR is unset (/tmp/torchinductor_<user>)."""
-    try:
-        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
-    except ImportError:  # another torch layout: the same rule, written out
-        import getpass
-        import re
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 
-        return os.path.join(tempfile.gettempdir(), "torchinductor_" + re.sub(r'[\\/:*?"<>|]', "_", getpass.getuser()))
     return default_cache_dir()
 
 

@@ -229,16 +229,8 @@ class XelaStreamProcess:
 
     def error(self) -> BaseException | None:
         """The client's fatal error, or the reader process's death (named); else None."""
-        if self._error is not None or not self._connected:
-            return self._error
-        code = self._proc.exit_code()
-        if code is not None:
-            self._error = XelaError(self._proc.death_message(code))
-        elif self._proc.status()[0]:
-            try:
-                self._error = self._proc.request("error")
-            except XelaError as e:
-                self._error = e
+        if self._error is None and self._connected:
+            self._error = self._proc.failure()
         return self._error
 
     # ----- baseline -----
