@@ -76,6 +76,15 @@ _TIGHT_LEAD_M = 0.0005  # a tight fixture: the wanted depth leads the object by 
 # steers it back when it rolls ahead of where it sat at reset, or (a coin gripped further back) ahead of where the
 # pads still clear the rails at success (`Expert.roll0`; `Expert._grasp_jacobian`'s last row).
 _HOLD_ROLL = {"pencil": False, "coin": True, "clip": False}
+# The coin's slot sits left, middle or right of the coin (its position along the slot's length is the cell), and
+# nothing the policy senses tells which before the coin touches the fixture (the first-frame slot probe is at
+# chance). An expert that slid toward the slot from the first tick acted on what its students cannot know:
+# behaviour cloning averaged left and right into the middle. So the coin's expert feels first, as a person
+# who cannot see the slot would: it goes in where the coin is, and slides along the slot only once the coin's
+# rim has met one of the slot's ends (the end pushes it toward the slot's middle, which the pads feel as shear),
+# or once the coin is blocked on the plate. A coin that clears both ends goes straight in.
+_FEEL_FIRST = {"pencil": False, "coin": True, "clip": False}
+_SLIDE_TOL_M = 0.001  # felt: slid along the slot to within this of its middle, the coin goes on in
 
 
 class TipKinematics:
@@ -160,6 +169,16 @@ class Expert:
         self.hold_depth: float | None = None
         self.retries = 0
         self.stuck_s = 0.0
+        # Feel-first (the coin): hold the coin where it is along the slot until it touches the fixture.
+        self.feel_first = _FEEL_FIRST[self.spec.task]
+        self.felt = not self.feel_first
+        self.hold_along: float | None = None
+        self._end_geoms = np.array(
+            [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ("slot_end_pos", "slot_end_neg")]
+            if self.feel_first
+            else [],
+            dtype=int,
+        )
         # Alignment the expert waits for before entering: the lateral error across the tight direction and
         # the tilt, both well inside the fixture's clearance.
         if self.spec.task == "pencil":
@@ -204,6 +223,16 @@ class Expert:
         geom = np.asarray(d.contact.geom[:n])
         fixture = np.isin(geom, h.fixture_geom_ids).any(axis=1)
         return bool((fixture & (h.geom_tip[geom] >= 0).any(axis=1)).any())
+
+    def object_on_fixture(self, geoms: np.ndarray | None = None) -> bool:
+        """Whether the object touches the fixture (only the geoms `geoms` of it when given)."""
+        d, h = self.world.data, self.world.hand
+        n = d.ncon
+        if n == 0:
+            return False
+        geom = np.asarray(d.contact.geom[:n])
+        fixture = np.isin(geom, h.fixture_geom_ids if geoms is None else geoms).any(axis=1)
+        return bool((fixture & h.is_object_geom[geom].any(axis=1)).any())
 
     def advance_goal(self, t: float, depth: float, lateral: float, tilt: float) -> float:
         """Move the wanted depth on: hold while aligning, slow near the entrance, back off when blocked."""
@@ -309,12 +338,25 @@ class Expert:
         else:
             lateral = abs(float(n_face @ rel))
             tilt = float(np.arccos(np.clip(abs(n_face @ u), -1.0, 1.0)))
+        slide = 0.0
+        if self.feel_first:
+            s_dir = st.fixture_rot[:, 0]  # along the slot's length
+            if self.hold_along is None:
+                self.hold_along = float(s_dir @ lead)
+            self.felt = self.felt or self.object_on_fixture(self._end_geoms)
+            slide = float(s_dir @ (st.fixture_pos - lead))
         goal = self.advance_goal(w.t, depth, lateral, tilt)
+        if self.felt and abs(slide) > _SLIDE_TOL_M and self.feel_first:
+            # Felt, not yet slid to the slot's middle: no deeper (the rim would only press on the slot's end).
+            self.goal = goal = min(goal, depth)
         if w.success or self.hold_depth is not None:
             # Done: hold where the object is (never push a seated object further).
             self.hold_depth = min(goal, depth) if self.hold_depth is None else self.hold_depth
             goal = self.hold_depth
         lead_star = st.fixture_pos + goal * e
+        if not self.felt:
+            # Not felt yet: along the slot the coin stays where it was at the start.
+            lead_star = lead_star + (self.hold_along - s_dir @ lead_star) * s_dir
         s = p.expert_orient_scale_m
         u_star = n_face * np.sign(n_face @ u or 1.0)
         if self.flat:
@@ -348,8 +390,12 @@ class Expert:
             err[3:9] *= _MAX_ERR_M / nrm
         if depth > _GUIDED_DEPTH_M:
             # In the fixture: it guides the object. Push along the axis only; correcting the pose against the
-            # fixture's walls would pry the object out of the grasp.
-            err[:3] = (e @ err[:3]) * e
+            # fixture's walls would pry the object out of the grasp. Along the slot's length nothing guides the
+            # coin: there it slides on toward the middle once felt.
+            keep = (e @ err[:3]) * e
+            if self.feel_first and self.felt:
+                keep = keep + (s_dir @ err[:3]) * s_dir
+            err[:3] = keep
             err[3:9] = 0.0
         if self.flat:
             # The roll: the pads' contacts (object frame) steered back once they have rolled ahead of where they sat
