@@ -96,6 +96,19 @@ def test_coin_expert_keeps_the_pads_off_the_slots_rails():
     assert [bool(e.success) for e in eps] == [True] * len(seeds)  # success: through the slot before any drop
 
 
+@pytest.mark.e2e
+def test_coin_expert_feels_for_the_slot_before_it_slides():
+    """Nothing the policy senses tells the left slot from the right before the coin touches the fixture, so the
+    expert does not act on it either: with the same seed, its commands for the two slots are the same until the rim
+    meets a slot end; then it slides toward each slot's middle (opposite ways) and both coins go in."""
+    cells = [{"coin": "100yen", "slot": "left"}, {"coin": "100yen", "slot": "right"}]
+    left, right = generate_batch("coin", [2001, 2001], cells, steps=60)
+    before = 15  # 1.5 s: the coin is still above the slot (the rim meets an end after about 2.3 s)
+    np.testing.assert_array_equal(left.frames["action"][:before], right.frames["action"][:before])
+    assert np.abs(left.frames["action"][-1] - right.frames["action"][-1]).max() > 0.01
+    assert left.success and right.success
+
+
 def _angle_probe_data(seeds: range):
     cells = _train_cells("pencil")
     conds = [c for c in cells for _ in seeds]

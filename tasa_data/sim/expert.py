@@ -16,6 +16,10 @@ Jacobian toward
   it backs off and realigns; inside the fixture it only pushes along the axis (slowly where the pads ride on
   the fixture); then it holds there.
 
+The coin's expert feels first (`_FEEL_FIRST`): it goes in where the coin is, and slides along the slot toward its
+middle only once the rim has met one of the slot's ends, since nothing its students sense tells the slot's side
+before that contact.
+
 The coin's grip also keeps where the pads sit on it: the round tips roll on its faces as the fingers turn, and a
 contact rolled toward the coin's centre puts the pads on the slot's rails before the coin is in (`_HOLD_ROLL`).
 
@@ -269,6 +273,13 @@ class Expert:
         ax = np.einsum("bij,kj->bki", R, axes_local).reshape(len(q), -1) * self.preset.expert_orient_scale_m
         return np.hstack([lead, ax, sep[:, None]])
 
+    def _separation(self, q: np.ndarray) -> np.ndarray:
+        """(B,) the gap between the index and thumb tip surfaces at joints q (B, n): the grip's row of `_task`."""
+        pos, _ = self.fk(q)
+        i, j = self.world.i_idx, self.world.i_thb
+        r = self.world.kin.tip_radius
+        return np.linalg.norm(pos[:, i] - pos[:, j], axis=-1) - r[i] - r[j]
+
     def _grasp_jacobian(self, q: np.ndarray, lead: np.ndarray, a: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(13, n): the object's motion per joint motion with the object stuck to the pads' material points.
 
@@ -354,22 +365,22 @@ class Expert:
             self.hold_depth = min(goal, depth) if self.hold_depth is None else self.hold_depth
             goal = self.hold_depth
         lead_star = st.fixture_pos + goal * e
-        if not self.felt:
+        if not self.felt and self.hold_along is not None:
             # Not felt yet: along the slot the coin stays where it was at the start.
             lead_star = lead_star + (self.hold_along - s_dir @ lead_star) * s_dir
         s = p.expert_orient_scale_m
         u_star = n_face * np.sign(n_face @ u or 1.0)
         if self.flat:
             J = self._grasp_jacobian(w.q, lead, a, u)
-            Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
+            sep_c = self._separation(self.q_cmd[None] + self._probe)
         else:
             # The object's motion per joint motion (the object taken as stuck in the pinch frame) about the measured
             # joints; the grip's separation about the command (what the PD loop squeezes toward).
-            Xc = self._task(self.q_cmd[None] + self._probe, lead_local, axes_local)
+            sep_c = self._separation(self.q_cmd[None] + self._probe)
             X = self._task(w.q[None] + self._probe, lead_local, axes_local)
             J = ((X[1:] - X[0]) / _FD_STEP_RAD).T  # (10, n)
-            J[-1] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
-        err = np.hstack([lead_star - lead, s * (e - a), s * (u_star - u), self.sep_star - Xc[0, -1]])
+            J[-1] = (sep_c[1:] - sep_c[0]) / _FD_STEP_RAD
+        err = np.hstack([lead_star - lead, s * (e - a), s * (u_star - u), self.sep_star - sep_c[0]])
         if self.spec.task == "clip":
             # Along the sheet's edge the clip goes on where it is (as a person clips a sheet): it is steered along
             # the edge only to keep the whole clip on the sheet. Sliding it there turns it in the grip.
@@ -409,7 +420,7 @@ class Expert:
                 f = w.grip_force()
                 err[9] = (self.grip0 - 0.5 * (f[w.i_idx] + f[w.i_thb])) / self.grip_stiffness
             else:
-                J[9] = (Xc[1:, -1] - Xc[0, -1]) / _FD_STEP_RAD
+                J[9] = (sep_c[1:] - sep_c[0]) / _FD_STEP_RAD
         else:
             rows = self.rows
         err, J = err[rows], J[rows]
