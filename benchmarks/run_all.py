@@ -23,6 +23,13 @@ def _reliability_rows() -> list[dict]:
     return list(reliability_rows())
 
 
+def _print_rows(rows: list[dict]) -> None:
+    for r in rows:
+        v = r["value"]
+        shown = f"{v:,.3f}" if isinstance(v, float) else str(v)
+        print(f"{r['bench']:<14} {r['name']:<46} {shown:>14} {r['unit']:<10} {r['goal']}")
+
+
 def main() -> int:
     argv = sys.argv[1:]
     # `run_all.py record -- --pass_s 30`: what follows `--` goes to each chosen bench (make bench BENCH_ARGS=...).
@@ -43,12 +50,13 @@ def main() -> int:
             if rc != 0:
                 failed.append(script.name)
         rows = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
-    rows += _reliability_rows()
     print("\n" + "=" * 100 + "\nSUMMARY (all figures measured in this run)\n" + "=" * 100)
-    for r in rows:
-        v = r["value"]
-        shown = f"{v:,.3f}" if isinstance(v, float) else str(v)
-        print(f"{r['bench']:<14} {r['name']:<46} {shown:>14} {r['unit']:<10} {r['goal']}")
+    _print_rows(rows)
+    earlier = _reliability_rows()
+    if earlier:
+        print("\n" + "=" * 100 + "\nLATEST RELIABILITY FIGURES (earlier fuzz / crash-trials / soak runs, not this one)")
+        print("=" * 100)
+        _print_rows(earlier)
     if failed:
         print(f"\nfailed benchmarks: {', '.join(failed)}")
     return 1 if failed else 0

@@ -85,8 +85,8 @@ _HOLD_ROLL = {"pencil": False, "coin": True, "clip": False}
 # chance). An expert that slid toward the slot from the first tick acted on what its students cannot know:
 # behaviour cloning averaged left and right into the middle. So the coin's expert feels first, as a person
 # who cannot see the slot would: it goes in where the coin is, and slides along the slot only once the coin's
-# rim has met one of the slot's ends (the end pushes it toward the slot's middle, which the pads feel as shear),
-# or once the coin is blocked on the plate. A coin that clears both ends goes straight in.
+# rim has met one of the slot's ends (the end pushes it toward the slot's middle; from then on touch tells the side:
+# docs/simulation.md, the slot probe). A coin that clears both ends goes straight in.
 _FEEL_FIRST = {"pencil": False, "coin": True, "clip": False}
 _SLIDE_TOL_M = 0.001  # felt: slid along the slot to within this of its middle, the coin goes on in
 
@@ -357,7 +357,7 @@ class Expert:
             self.felt = self.felt or self.object_on_fixture(self._end_geoms)
             slide = float(s_dir @ (st.fixture_pos - lead))
         goal = self.advance_goal(w.t, depth, lateral, tilt)
-        if self.felt and abs(slide) > _SLIDE_TOL_M and self.feel_first:
+        if self.feel_first and self.felt and abs(slide) > _SLIDE_TOL_M:
             # Felt, not yet slid to the slot's middle: no deeper (the rim would only press on the slot's end).
             self.goal = goal = min(goal, depth)
         if w.success or self.hold_depth is not None:
