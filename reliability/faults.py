@@ -73,11 +73,19 @@ class RigFaults:
             raise ValueError("fault injection needs the sim or fake backend for every device")
         self.events: list[FaultEvent] = []
         self._timers: list[threading.Timer] = []
+        self.restore_errors: list[str] = []  # restores that failed (see _later)
         self._lock = threading.Lock()
         self.disk: DiskFiller | None = None
 
     def _later(self, seconds: float, fn) -> None:
-        t = threading.Timer(seconds, fn)
+        def run() -> None:
+            # A restore that fails (the rig went away as it came due) is recorded, not raised in a timer thread.
+            try:
+                fn()
+            except Exception as e:  # any failure of the rig's own call
+                self.restore_errors.append(f"{type(e).__name__}: {e}")
+
+        t = threading.Timer(seconds, run)
         t.name = "fault-restore"
         t.daemon = True
         with self._lock:
