@@ -218,25 +218,22 @@ class Expert:
         n = len(self.q_cmd)
         self._probe = np.vstack([np.zeros(n), _FD_STEP_RAD * np.eye(n)])
 
+    def _touching(self, fixture_ids: np.ndarray, other: np.ndarray) -> bool:
+        """Whether a contact now pairs one of the geoms `fixture_ids` with a geom where the mask `other` is set."""
+        d = self.world.data
+        if d.ncon == 0:
+            return False
+        geom = np.asarray(d.contact.geom[: d.ncon])
+        return bool((np.isin(geom, fixture_ids).any(axis=1) & other[geom].any(axis=1)).any())
+
     def pads_on_fixture(self) -> bool:
         """Whether a fingertip touches the fixture (the pads reach the slot's rails as the coin goes in)."""
-        d, h = self.world.data, self.world.hand
-        n = d.ncon
-        if n == 0:
-            return False
-        geom = np.asarray(d.contact.geom[:n])
-        fixture = np.isin(geom, h.fixture_geom_ids).any(axis=1)
-        return bool((fixture & (h.geom_tip[geom] >= 0).any(axis=1)).any())
+        h = self.world.hand
+        return self._touching(h.fixture_geom_ids, h.geom_tip >= 0)
 
-    def object_on_fixture(self, geoms: np.ndarray | None = None) -> bool:
-        """Whether the object touches the fixture (only the geoms `geoms` of it when given)."""
-        d, h = self.world.data, self.world.hand
-        n = d.ncon
-        if n == 0:
-            return False
-        geom = np.asarray(d.contact.geom[:n])
-        fixture = np.isin(geom, h.fixture_geom_ids if geoms is None else geoms).any(axis=1)
-        return bool((fixture & h.is_object_geom[geom].any(axis=1)).any())
+    def coin_on_slot_end(self) -> bool:
+        """Whether the coin's rim touches one of the slot's ends (the feel-first expert's cue to slide)."""
+        return self._touching(self._end_geoms, self.world.hand.is_object_geom)
 
     def advance_goal(self, t: float, depth: float, lateral: float, tilt: float) -> float:
         """Move the wanted depth on: hold while aligning, slow near the entrance, back off when blocked."""
@@ -354,7 +351,7 @@ class Expert:
             s_dir = st.fixture_rot[:, 0]  # along the slot's length
             if self.hold_along is None:
                 self.hold_along = float(s_dir @ lead)
-            self.felt = self.felt or self.object_on_fixture(self._end_geoms)
+            self.felt = self.felt or self.coin_on_slot_end()
             slide = float(s_dir @ (st.fixture_pos - lead))
         goal = self.advance_goal(w.t, depth, lateral, tilt)
         if self.feel_first and self.felt and abs(slide) > _SLIDE_TOL_M:
