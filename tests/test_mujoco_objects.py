@@ -18,7 +18,7 @@ from tasa_data.sim.mujoco.objects import (
 )
 from tasa_data.sim.mujoco.world import MujocoWorld
 from tasa_data.sim.operator import project_to_separation
-from tasa_data.sim.presets import DEFAULT_PRESET
+from tasa_data.sim.presets import DEFAULT_PRESET, get_preset
 
 P = DEFAULT_OBJECT_PARAMS
 STICK_MPS = 1e-3  # a held object's pads slide slower than this (MuJoCo's soft friction creeps a little)
@@ -219,3 +219,29 @@ def test_bringing_the_fixture_onto_the_held_object_succeeds(task: str, condition
 def test_object_tasks_need_a_known_task() -> None:
     with pytest.raises(ValueError, match="object"):
         object_spec("self_touch", None)
+
+
+def test_a_varied_grip_squeezes_each_trial_differently_and_the_expert_keeps_it() -> None:
+    from tasa_data.sim.expert import Expert
+
+    cond = {"coin": "100yen", "slot": "left"}
+    # The default world grips every trial of a cell alike (a trial's seed moves only noise and placement).
+    a, b = (MujocoWorld("coin", cond, seed=s) for s in (1, 2))
+    assert np.array_equal(a.q_grip, b.q_grip) and a.grip_squeeze_m == b.grip_squeeze_m == DEFAULT_PRESET.grip_squeeze_m
+    # varied_grip: each seed its own squeeze (within the spread), the same seed the same grasp.
+    vg = get_preset("varied_grip")
+    worlds = [MujocoWorld("coin", cond, preset=vg, seed=s) for s in (1, 2, 3, 1)]
+    squeezes = np.array([w.grip_squeeze_m for w in worlds])
+    assert np.all(np.abs(squeezes / vg.grip_squeeze_m - 1.0) <= vg.grip_squeeze_spread)
+    assert len(set(squeezes[:3])) == 3 and squeezes[0] == squeezes[3]
+    assert np.array_equal(worlds[0].q_grip, worlds[3].q_grip)
+    # A harder squeeze presses harder: the settled grip force follows the trial's squeeze, and holds.
+    force = np.array([w.grip_force().sum() for w in worlds[:3]])
+    assert all(w.held() for w in worlds)
+    assert np.array_equal(np.argsort(force), np.argsort(squeezes[:3]))
+    # The expert holds the trial's grip, not the preset's nominal one.
+    expert = Expert(worlds[1])
+    assert expert.sep_star == pytest.approx(worlds[1].spec.thickness - squeezes[1])
+    # A reset to another trial's seed takes that trial's grasp.
+    worlds[0].reset(seed=2)
+    assert worlds[0].grip_squeeze_m == squeezes[1] and np.array_equal(worlds[0].q_grip, worlds[1].q_grip)

@@ -44,6 +44,25 @@ def test_the_full_size_is_the_papers_protocol(tmp_path):
     assert names.index("evaluate/grip/pencil") < names.index("train/clip/rt_only")
 
 
+def test_the_preset_reaches_every_simulated_step_and_names_the_run(tmp_path, monkeypatch):
+    from tasa_data.cli import CliError
+    from tasa_data.evaluation.reproduce import generate
+    from tasa_data.evaluation.reproduce.cli import ReproduceConfig, build_plan, resume_command
+
+    cfg = ReproduceConfig(out=str(tmp_path), quick=True, preset="varied_grip")
+    plan = build_plan(cfg)
+    assert plan.preset == "varied_grip" and plan.sizes()["preset"] == "varied_grip"
+    assert "--preset=varied_grip" in resume_command(cfg)
+    # A default run's sizes are what they were before the option, so its plan.json still names the same run.
+    assert "preset" not in build_plan(ReproduceConfig(out=str(tmp_path), quick=True)).sizes()
+    seen = []
+    monkeypatch.setattr(generate, "run_command", lambda name, fn, args: seen.append(args))
+    generate.generate_self_touch(plan)
+    assert "--preset=varied_grip" in seen[0]
+    with pytest.raises(CliError, match="preset"):
+        build_plan(ReproduceConfig(out=str(tmp_path), quick=True, preset="windy"))
+
+
 def test_bare_boolean_flags_are_switched_on():
     argv = eval_cli.bare_flags(["--out", "x", "--quick", "--fresh"], eval_cli.ReproduceConfig)
     assert argv == ["--out", "x", "--quick=true", "--fresh=true"]

@@ -23,8 +23,8 @@ before that contact.
 The coin's grip also keeps where the pads sit on it: the round tips roll on its faces as the fingers turn, and a
 contact rolled toward the coin's centre puts the pads on the slot's rails before the coin is in (`_HOLD_ROLL`).
 
-The grip is kept by a separation target on the fingertips (the object's thickness less
-`preset.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings (the clip: the settled
+The grip is kept by a separation target on the fingertips (the object's thickness less the trial's squeeze,
+`world.grip_squeeze_m`), so the PD lag carries the grip force as in the recordings (the clip: the settled
 grip force). The Jacobian maps joint motion to motion of the object as if it stuck in the pads: the lead
 in the pinch frame, a flat object (coin, clip) at the pads' material points with the tips' centre line
 square to its face (`Expert._grasp_jacobian`). The object's pose is re-read every tick, so a slip is seen
@@ -52,9 +52,10 @@ _FD_STEP_RAD = 1e-4
 # (the joints then lag the command and the face does not turn: a coin moved to the right slot tilted 3 deg and
 # stayed there).
 _GRASP_MODEL = {"pencil": False, "coin": True, "clip": True}
-# How a flat object's grip is held: the coin by the commanded tip separation (the object's thickness less
-# `preset.grip_squeeze_m`, as the lead); the clip as the settled grip force (the sheet drags on its plates while it
-# slides on, and a separation target then let the grip fade below the hold force in the big clip's longer moves).
+# How a flat object's grip is held: the coin by the commanded tip separation (the object's thickness less the
+# trial's squeeze, `world.grip_squeeze_m`, as the lead); the clip as the settled grip force (the sheet drags on its
+# plates while it slides on, and a separation target then let the grip fade below the hold force in the big clip's
+# longer moves).
 _GRIP_AS_FORCE = {"pencil": False, "coin": False, "clip": True}
 # A flat grasp: the loop gain is this many times `preset.expert_gain` (DART's noise moves the rim by about the
 # slot's clearance; a faster loop holds it in line).
@@ -154,7 +155,7 @@ class Expert:
         p, op = world.preset, world.object_params
         self.preset = p
         self.q_cmd = world.q_cmd.copy()  # the expert's clean command (the grip at reset)
-        self.sep_star = self.spec.thickness - p.grip_squeeze_m
+        self.sep_star = self.spec.thickness - world.grip_squeeze_m  # this trial's grasp
         # Orientation rows: the leading axis (the lead) or the face normal (coin, clip). A lead is round (its roll
         # is free); a coin is a disc (a turn in its own plane changes nothing: its rim's foremost point is steered);
         # the clip's turn in the sheet's plane is left to the grasp (the predicate takes any place on the edge).
@@ -214,7 +215,7 @@ class Expert:
         # as the pads see it (the grip force per metre of commanded squeeze).
         f0 = world.grip_force()
         self.grip0 = float(0.5 * (f0[world.i_idx] + f0[world.i_thb]))
-        self.grip_stiffness = max(self.grip0, p.hold_force_n) / p.grip_squeeze_m
+        self.grip_stiffness = max(self.grip0, p.hold_force_n) / world.grip_squeeze_m
         n = len(self.q_cmd)
         self._probe = np.vstack([np.zeros(n), _FD_STEP_RAD * np.eye(n)])
 

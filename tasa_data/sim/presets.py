@@ -1,7 +1,8 @@
 """Simulator presets: every physical, sensor, operator and task constant of the simulated rig, documented.
 
 A preset is a frozen dataclass; `get_preset("default")` is a clean rig, `get_preset("hard")` a noisier
-one (more sensor noise and drift, dropouts, a shakier operator, sloppier placement). Override single
+one (more sensor noise and drift, dropouts, a shakier operator, sloppier placement), `get_preset("varied_grip")`
+the default rig with a grasp that squeezes differently from trial to trial. Override single
 fields with `dataclasses.replace(get_preset("default"), noise_z_counts=10.0)`. The MuJoCo model's own
 constants (pads, friction, stepping) are `tasa_data.sim.mujoco.model.MujocoParams`. Units are SI unless a name says
 otherwise (counts are raw uSkin counts).
@@ -69,6 +70,9 @@ class SimPreset:
 
     # ----- object tasks: grasp, placement and the expert operator -----
     grip_squeeze_m: float = 0.015  # commanded overshoot of the pinch onto the held object
+    # A trial's grasp: its squeeze is grip_squeeze_m x (1 + U(-s, s)) from the episode's "grip" stream, as a person's
+    # grip varies from trial to trial (0: every trial of a cell grips alike; the "varied_grip" preset: 0.5).
+    grip_squeeze_spread: float = 0.0
     hold_force_n: float = 0.15  # grip normal force of both pads below which the object counts as released
     place_sigma_m: float = 0.0004  # fixture placement jitter per trial (each lateral axis)
     expert_align_s: float = 0.5  # the expert aligns the object on the fixture's axis for this long
@@ -99,11 +103,14 @@ HARD_PRESET = replace(
     dart_sigma_rad=0.006,
 )
 
-PRESETS: dict[str, SimPreset] = {"default": DEFAULT_PRESET, "hard": HARD_PRESET}
+# The default world, but each trial's grasp squeezes differently (docs/simulation.md, "The grasp from trial to trial").
+VARIED_GRIP_PRESET = replace(DEFAULT_PRESET, name="varied_grip", grip_squeeze_spread=0.5)
+
+PRESETS: dict[str, SimPreset] = {"default": DEFAULT_PRESET, "hard": HARD_PRESET, "varied_grip": VARIED_GRIP_PRESET}
 
 
 def get_preset(preset: str | SimPreset = "default") -> SimPreset:
-    """A preset by name ("default", "hard"), or the given preset unchanged."""
+    """A preset by name ("default", "hard", "varied_grip"), or the given preset unchanged."""
     if isinstance(preset, SimPreset):
         return preset
     try:

@@ -1,10 +1,11 @@
-"""Independent random streams per episode: an episode's sensor noise, operator, object placement and stamps."""
+"""Independent random streams per episode: sensor noise, operator, object placement, stamps, DART and the grasp."""
 
 from __future__ import annotations
 
 import numpy as np
 
-STREAMS = ("sensor", "operator", "object", "timing", "dart")
+# New streams go at the end: a stream's index seeds it, so the earlier streams keep their draws.
+STREAMS = ("sensor", "operator", "object", "timing", "dart", "grip")
 
 
 def episode_rng(seed: int, stream: str) -> np.random.Generator:

@@ -37,6 +37,8 @@ class ReproduceConfig:
     motion_epochs: int = 0
     # Override the trials per cell per variant (0: keep; the paper: 10).
     trials: int = 0
+    # Simulator preset of every episode and trial: default, hard or varied_grip (a grasp that varies by trial).
+    preset: str = "default"
     log_level: str = "WARNING"
 
 
@@ -45,8 +47,11 @@ def build_plan(cfg: ReproduceConfig):
     from dataclasses import replace
 
     from tasa_data.evaluation.reproduce.plan import plan_for
+    from tasa_data.sim.presets import PRESETS
 
     size = "quick" if cfg.quick else cfg.size
+    if cfg.preset not in PRESETS:
+        raise CliError(f"--preset: unknown {cfg.preset!r}; choose from {', '.join(PRESETS)}")
     try:
         plan = plan_for(
             size,
@@ -54,6 +59,7 @@ def build_plan(cfg: ReproduceConfig):
             workers=cfg.workers or None,
             selftouch_epochs=cfg.selftouch_epochs or None,
             motion_epochs=cfg.motion_epochs or None,
+            preset=cfg.preset,
         )
     except ValueError as e:
         raise CliError(str(e)) from None
@@ -77,6 +83,8 @@ def resume_command(cfg: ReproduceConfig) -> str:
             args.append(f"--{name}={getattr(cfg, name)}")
     if cfg.tasks:
         args.append(f"--tasks={json.dumps(cfg.tasks)}")
+    if cfg.preset != "default":
+        args.append(f"--preset={cfg.preset}")
     return "tasa-eval reproduce " + shlex.join(args)
 
 

@@ -60,6 +60,7 @@ def _generate(
             f"--episodes={n}",
             f"--steps={steps}",
             f"--seed={first}",
+            f"--preset={plan.preset}",
             f"--workers={workers}",
             # One process: chunks of up to 25 (the log shows the progress); several: a few chunks per worker.
             f"--batch_size={min(25, n) if workers == 1 else max(1, min(25, -(-n // (2 * workers))))}",

@@ -84,6 +84,8 @@ class ReproducePlan:
     variants: tuple[str, ...] = VARIANTS
     # Bootstrap resamples for the r intervals.
     n_boot: int = 1000
+    # The simulator preset of every generated episode and trial (tasa_data.sim.presets; e.g. varied_grip).
+    preset: str = "default"
     # tqdm bars in training (off in the tests: they only clutter the captured output).
     progress: bool = True
     # Simulation processes (not part of the sizes: the episodes depend only on their seeds).
@@ -97,6 +99,8 @@ class ReproducePlan:
         d = asdict(self)
         for k in ("out", "workers", "progress"):
             d.pop(k)
+        if d["preset"] == "default":
+            d.pop("preset")  # so the plan.json of a run from before the option still names the same run
         d["variants"] = list(self.variants)
         d["tasks"] = {
             name: {**asdict(t), "cells": [dict(c) for c in t.cells], "demo_cells": [dict(c) for c in t.demo_cells]}

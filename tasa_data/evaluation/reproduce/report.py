@@ -111,7 +111,7 @@ def run_section(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], in
     lines = [
         "## Run",
         "",
-        f"- size: **{plan.size}**; output folder `{plan.out}`",
+        f"- size: **{plan.size}**; simulator preset **{plan.preset}**; output folder `{plan.out}`",
         f"- this invocation: {info.started} to {info.ended}, {info.wall_s:.0f} s wall; ran {len(ran)} of "
         f"{len(steps)} steps (the others were complete from an earlier run)",
         f"- machine: {m['host']}, {m['platform']}, Python {m['python']}, {m['cpu_cores']} CPU cores, "

@@ -44,7 +44,7 @@ def run_trials(plan: ReproducePlan, task: str, variant: str) -> None:
     ckpt = motion_ckpt(plan, task, variant)
     controller = load_motion_controller(ckpt)
     profile = controller.policy.config.profile
-    runner = SimTrialRunner(task, profile, steps=sizes.trial_steps)
+    runner = SimTrialRunner(task, profile, plan.preset, steps=sizes.trial_steps)
     cells = sizes.rollout_cells(task)
     name = variant_name(variant)
     t0 = time.monotonic()

@@ -33,6 +33,7 @@ from tasa_data.sim.kinematics import HandKinematics
 from tasa_data.sim.mujoco.model import COLLIDE_OBJECT, COLLIDE_STATIC, SceneSpec
 from tasa_data.sim.operator import pinch_library, project_to_separation
 from tasa_data.sim.presets import SimPreset
+from tasa_data.sim.streams import episode_rng
 
 MM = 1e-3
 OBJECT_TASKS: tuple[str, ...] = ("pencil", "coin", "clip")
@@ -179,6 +180,15 @@ def pinch_frame(kin: HandKinematics, q: np.ndarray, i_idx: int, i_thb: int) -> P
     z = st.tip_rot[0, i_idx, :, 2]
     w = _unit(z - (z @ u) * u)
     return PinchFrame(m, u, w, np.cross(u, w))
+
+
+def trial_squeeze(preset: SimPreset, seed: int) -> float:
+    """The commanded squeeze (m) of the grasp of the episode with this seed: `grip_squeeze_m`, spread from trial
+    to trial by `grip_squeeze_spread` (uniform, from the episode's "grip" stream)."""
+    if preset.grip_squeeze_spread <= 0:
+        return float(preset.grip_squeeze_m)
+    u = float(episode_rng(seed, "grip").uniform(-1.0, 1.0))
+    return float(preset.grip_squeeze_m * (1.0 + preset.grip_squeeze_spread * u))
 
 
 def grasp_pose(profile: HandProfile, preset: SimPreset, thickness: float, squeeze: float) -> tuple[np.ndarray, ...]:

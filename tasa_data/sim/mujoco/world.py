@@ -37,6 +37,7 @@ from tasa_data.sim.mujoco.objects import (
     scene_xml,
     slide_axes,
     success,
+    trial_squeeze,
 )
 from tasa_data.sim.mujoco.taxels import TaxelFrame, TaxelReadout
 from tasa_data.sim.presets import SimPreset, get_preset
@@ -81,12 +82,7 @@ class MujocoWorld:
         scene = None
         if task != "self_touch":
             self.spec = object_spec(task, condition, object_params)
-            self.q_open, self.q_grip = grasp_pose(
-                profile,
-                self.preset,
-                self.spec.thickness - object_params.grip_pre_squeeze_m,
-                self.preset.grip_squeeze_m,
-            )
+            self._grasp_for(self.seed)
             names = profile.active_fingers
             self.i_idx, self.i_thb = names.index("index"), names.index("thumb")
             self.pinch = pinch_frame(self.kin, self.q_open, self.i_idx, self.i_thb)  # at the grasp pose
@@ -105,6 +101,16 @@ class MujocoWorld:
             self.object_dof = slice(m.jnt_dofadr[jnt], m.jnt_dofadr[jnt] + 6)
         self.reset(seed=self.seed)
 
+    def _grasp_for(self, seed: int) -> None:
+        """The open and gripping poses of the grasp of the episode with this seed (its squeeze: `trial_squeeze`)."""
+        self.grip_squeeze_m = trial_squeeze(self.preset, seed)
+        self.q_open, self.q_grip = grasp_pose(
+            self.profile,
+            self.preset,
+            self._object_spec().thickness - self.object_params.grip_pre_squeeze_m,
+            self.grip_squeeze_m,
+        )
+
     # ----- state -----
     def reset(self, q0: np.ndarray | None = None, seed: int | None = None) -> None:
         """Rest at q0, or by default at home (self-touch) or in the grasp (object tasks).
@@ -117,6 +123,8 @@ class MujocoWorld:
         """
         if seed is not None:
             self.seed = int(seed)
+            if self.spec is not None and self.preset.grip_squeeze_spread > 0:
+                self._grasp_for(self.seed)  # the new trial's grasp (the open pose, so the placement, is the same)
         m, d, p = self.model, self.data, self.preset
         self.sensor = TactileSensor([episode_rng(self.seed, "sensor")], self.profile, p)
         self._sensor_dt = 0.0  # drift time owed to the sensor (its OU update is exact over any interval)
