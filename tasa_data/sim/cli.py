@@ -36,7 +36,7 @@ class GenerateConfig:
     fps: int = 10
     # Seed of the first episode; episode i uses seed + i.
     seed: int = 0
-    # Simulator preset: default or hard.
+    # Simulator preset: default, hard or varied_grip (docs/simulation.md, "Presets and parameters").
     preset: str = "default"
     # Hand profile name: default (index + thumb) or four_finger.
     profile: str = "default"
