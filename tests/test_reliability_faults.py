@@ -42,8 +42,17 @@ def test_faults_on_the_simulated_rig_are_detected_and_handled(tmp_path, host_flo
     keeping = KeepingWriter(inner)
     rig = Rig(RigConfig().with_backend("sim"), task=task.name, seed=3)
     control = HeadlessControl(printer=lambda m: None)
+    # A stall must fault whichever phase it lands in: an episode in progress (stale for fault_after_s), the baseline
+    # capture, or the wait for fresh samples before the first tick (ready_timeout_s, below the 2 s stall: with the
+    # default 5 s that wait would sit the stall out and start the episode when the sensor is back, faulting nothing).
     settings = SessionSettings(
-        episodes=10**6, episode_frames=15, baseline_s=0.2, fault_after_s=0.5, max_faults=10, quality=open_gate()
+        episodes=10**6,
+        episode_frames=15,
+        baseline_s=0.2,
+        fault_after_s=0.5,
+        max_faults=10,
+        quality=open_gate(),
+        ready_timeout_s=1.0,
     )
     try:
         rig.connect()
@@ -70,7 +79,8 @@ def test_faults_on_the_simulated_rig_are_detected_and_handled(tmp_path, host_flo
         faults.inject("xela_stall", duration_s=2.0)
         assert wait_for(lambda: any(r.status == "faulted" for r in session.results[n_results:]), 90)
         faulted = next(r for r in session.results[n_results:] if r.status == "faulted")
-        # The stall stops the episode in progress, or, when it lands in the next baseline capture, that attempt.
+        # The stall stops the episode in progress or, when it lands in the next baseline capture or the wait for fresh
+        # samples ("no fresh samples from tactile"), that attempt.
         assert "tactile" in faulted.reason or "no XELA frames" in faulted.reason, faulted.reason
 
         # ...and recording resumes once the sensor is back.
