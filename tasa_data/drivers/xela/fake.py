@@ -27,7 +27,7 @@ import numpy.typing as npt
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
-from tasa_data.drivers.xela.taxel_map import FingertipMap, allegro368_total_taxels, resolve_fingertip_map
+from tasa_data.drivers.xela.taxel_map import PRESETS, FingertipMap, allegro368_total_taxels, resolve_fingertip_map
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
 
 log = logging.getLogger(__name__)
@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 _ws_log = logging.getLogger(__name__ + ".websockets")
 _ws_log.setLevel(logging.WARNING)
 
-LAYOUTS: tuple[str, ...] = ("per_tip", "allegro368")
+LAYOUTS: tuple[str, ...] = PRESETS  # the fake serves each fingertip-map preset's layout
 FAULTS: tuple[str, ...] = ("malformed", "wrong_count", "counter_jump", "dropout", "oversized")
 REST_XY = 32768
 VERSION = "1.8.0b_fake"

@@ -47,11 +47,8 @@ def build_plan(cfg: ReproduceConfig):
     from dataclasses import replace
 
     from tasa_data.evaluation.reproduce.plan import plan_for
-    from tasa_data.sim.presets import PRESETS
 
     size = "quick" if cfg.quick else cfg.size
-    if cfg.preset not in PRESETS:
-        raise CliError(f"--preset: unknown {cfg.preset!r}; choose from {', '.join(PRESETS)}")
     try:
         plan = plan_for(
             size,

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from tasa_data.datasets.tasks import get_task
+from tasa_data.sim.presets import get_preset
 
 VARIANTS = ("rt_only", "rt_self", "rt_ext")
 SIZES = ("full", "demo", "quick")
@@ -173,6 +174,7 @@ def plan_for(size: str, out: str | Path, **overrides) -> ReproducePlan:
     plan = makers[size](Path(out))
     motion_epochs = overrides.pop("motion_epochs", None)
     plan = replace(plan, **{k: v for k, v in overrides.items() if v is not None})
+    get_preset(plan.preset)  # an unknown preset fails here, before any step runs
     if motion_epochs is not None:
         plan.tasks = {name: replace(t, motion_epochs=motion_epochs) for name, t in plan.tasks.items()}
     return plan

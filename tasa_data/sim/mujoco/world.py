@@ -123,7 +123,7 @@ class MujocoWorld:
         """
         if seed is not None:
             self.seed = int(seed)
-            if self.spec is not None and self.preset.grip_squeeze_spread > 0:
+            if self.spec is not None and trial_squeeze(self.preset, self.seed) != self.grip_squeeze_m:
                 self._grasp_for(self.seed)  # the new trial's grasp (the open pose, so the placement, is the same)
         m, d, p = self.model, self.data, self.preset
         self.sensor = TactileSensor([episode_rng(self.seed, "sensor")], self.profile, p)
