@@ -109,6 +109,21 @@ def test_coin_expert_feels_for_the_slot_before_it_slides():
     assert left.success and right.success
 
 
+@pytest.mark.e2e
+def test_coin_expert_aims_where_the_slot_is_put_until_the_coin_touches_it():
+    """The slot plate lands up to a few tenths of a millimetre off, more than the slot's clearance, and nothing the
+    policy senses tells where before the coin touches it. So the expert's commands do not depend on that jitter
+    until the coin touches the fixture; then it aligns on the slot where it is, and the coin goes in either way."""
+    cond = {"coin": "100yen", "slot": "left"}
+    exact = dataclasses.replace(get_preset("default"), place_sigma_m=0.0)
+    (jittered,) = generate_batch("coin", [2001], [cond], "default", steps=60)
+    (placed,) = generate_batch("coin", [2001], [cond], exact, steps=60)
+    before = 15  # 1.5 s: the coin is still above the plate (it touches after about 1.6 s)
+    np.testing.assert_array_equal(jittered.frames["action"][:before], placed.frames["action"][:before])
+    assert np.abs(jittered.frames["action"][-1] - placed.frames["action"][-1]).max() > 0.01
+    assert jittered.success and placed.success
+
+
 def _angle_probe_data(seeds: range):
     cells = _train_cells("pencil")
     conds = [c for c in cells for _ in seeds]

@@ -87,7 +87,10 @@ _HOLD_ROLL = {"pencil": False, "coin": True, "clip": False}
 # behaviour cloning averaged left and right into the middle. So the coin's expert feels first, as a person
 # who cannot see the slot would: it goes in where the coin is, and slides along the slot only once the coin's
 # rim has met one of the slot's ends (the end pushes it toward the slot's middle; from then on touch tells the side:
-# docs/simulation.md, the slot probe). A coin that clears both ends goes straight in.
+# docs/simulation.md, the slot probe). A coin that clears both ends goes straight in. Across the slot it is the
+# same: the slot plate lands `place_sigma_m` (0.4 mm) off, more than the 0.10-0.25 mm clearance, and nothing tells
+# the students where before the coin touches (docs/evaluation.md, point 7). So the expert aims at where the plate
+# is put (`MujocoWorld.fixture_nominal_pos`) until the coin touches the fixture, and at where it is after that.
 _FEEL_FIRST = {"pencil": False, "coin": True, "clip": False}
 _SLIDE_TOL_M = 0.001  # felt: slid along the slot to within this of its middle, the coin goes on in
 
@@ -177,6 +180,7 @@ class Expert:
         # Feel-first (the coin): hold the coin where it is along the slot until it touches the fixture.
         self.feel_first = _FEEL_FIRST[self.spec.task]
         self.felt = not self.feel_first
+        self.felt_across = not self.feel_first
         self.hold_along: float | None = None
         self._end_geoms = np.array(
             [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ("slot_end_pos", "slot_end_neg")]
@@ -231,6 +235,11 @@ class Expert:
         """Whether a fingertip touches the fixture (the pads reach the slot's rails as the coin goes in)."""
         h = self.world.hand
         return self._touching(h.fixture_geom_ids, h.geom_tip >= 0)
+
+    def coin_on_fixture(self) -> bool:
+        """Whether the coin touches the fixture anywhere (the feel-first expert's cue to align across the slot)."""
+        h = self.world.hand
+        return self._touching(h.fixture_geom_ids, h.is_object_geom)
 
     def coin_on_slot_end(self) -> bool:
         """Whether the coin's rim touches one of the slot's ends (the feel-first expert's cue to slide)."""
@@ -339,7 +348,13 @@ class Expert:
         m, R, _ = pinch_frames(w, w.q[None], self.fk)
         lead_local = R[0].T @ (lead - m[0])
         axes_local = np.stack([R[0].T @ a, R[0].T @ u])
-        rel = lead - st.fixture_pos
+        fixture = st.fixture_pos
+        if self.feel_first:
+            self.felt_across = self.felt_across or self.coin_on_fixture()
+            if not self.felt_across:
+                # Not touched yet: across the slot, the plate is taken to be where it was put.
+                fixture = fixture + float(n_face @ (w.fixture_nominal_pos - fixture)) * n_face
+        rel = lead - fixture
         depth = float(e @ rel)
         if self.spec.task == "pencil":
             lateral = float(np.linalg.norm(rel - (e @ rel) * e))
@@ -362,7 +377,7 @@ class Expert:
             # Done: hold where the object is (never push a seated object further).
             self.hold_depth = min(goal, depth) if self.hold_depth is None else self.hold_depth
             goal = self.hold_depth
-        lead_star = st.fixture_pos + goal * e
+        lead_star = fixture + goal * e
         if not self.felt and self.hold_along is not None:
             # Not felt yet: along the slot the coin stays where it was at the start.
             lead_star = lead_star + (self.hold_along - s_dir @ lead_star) * s_dir

@@ -162,6 +162,8 @@ class MujocoWorld:
     def _place_fixture(self, pos: np.ndarray, rot: np.ndarray) -> None:
         """Put the (static) fixture at pos with axes rot, jittered in its local x and y by the preset."""
         jitter = episode_rng(self.seed, "object").normal(0.0, self.preset.place_sigma_m, size=2)
+        # Where the fixture would be without the jitter: where the person puts it, and all the students know.
+        self.fixture_nominal_pos = np.asarray(pos, dtype=np.float64).copy()
         m = self.model
         m.body_pos[self.fixture_body] = pos + jitter[0] * rot[:, 0] + jitter[1] * rot[:, 1]
         quat = np.empty(4)
