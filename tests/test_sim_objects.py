@@ -70,9 +70,10 @@ def test_failed_demonstrations_are_labelled_failures(tmp_path):
 @pytest.mark.parametrize("task", ["pencil", "coin", "clip"])
 def test_expert_succeeds_on_the_training_cells(task):
     """One DART demonstration per training cell succeeds on at least 80 % of them (the >= 9/10 per cell figure, 10
-    trials per cell, is in docs/simulation.md)."""
+    trials per cell, is in docs/simulation.md). The coin's expert searches across the slot (a plate 0.6 mm off
+    takes it five or six tries, 15 s), so it gets the 20 s that `tasa-eval reproduce` demonstrates for."""
     cells = _train_cells(task)
-    eps = generate_batch(task, list(range(500, 500 + len(cells))), cells, steps=80)
+    eps = generate_batch(task, list(range(500, 500 + len(cells))), cells, steps=200 if task == "coin" else 80)
     wins = [bool(e.success) for e in eps]
     print(
         task,

@@ -90,7 +90,15 @@ _HOLD_ROLL = {"pencil": False, "coin": True, "clip": False}
 # docs/simulation.md, the slot probe). A coin that clears both ends goes straight in. Across the slot it is the
 # same: the slot plate lands `place_sigma_m` (0.4 mm) off, more than the 0.10-0.25 mm clearance, and nothing tells
 # the students where before the coin touches (docs/evaluation.md, point 7). So the expert aims at where the plate
-# is put (`MujocoWorld.fixture_nominal_pos`) until the coin touches the fixture, and at where it is after that.
+# is put (`MujocoWorld.fixture_nominal_pos`). Touch hardly tells the side either once the rim rests on a rail (a
+# probe on 1.5-4 s of tactile: 0.55 for the sign), so the expert does not read the plate's place after the touch
+# either: it searches, as a person feels for a slot they cannot see. Each time the rim is blocked on the plate it
+# lifts off and tries again a step further out, alternating sides (`search_offset`); once the rim dips into the
+# slot it holds the coin there across the slot and the walls guide it.
+_SEARCH_STEP_M = 0.0002  # each try lands this much further out than the one before it on that side
+_SEARCH_MAX_M = 0.0012  # tries go out to this (three times the plate's jitter), then start again
+_DIP_M = 0.0002  # the rim this far past the plate's top: it is in the slot
+_RIM_BLOCK_S = 0.2  # the rim at the plate this long without dipping in: blocked, lift off, next try
 _FEEL_FIRST = {"pencil": False, "coin": True, "clip": False}
 _SLIDE_TOL_M = 0.001  # felt: slid along the slot to within this of its middle, the coin goes on in
 
@@ -181,6 +189,9 @@ class Expert:
         self.feel_first = _FEEL_FIRST[self.spec.task]
         self.felt = not self.feel_first
         self.felt_across = not self.feel_first
+        self.try_k = 0  # the feel-first search's try across the slot (`search_offset`)
+        self.rim_s = 0.0  # how long the rim has been at the plate without dipping in
+        self.across_hold: float | None = None  # where across the slot the coin dipped in (held there)
         self.hold_along: float | None = None
         self._end_geoms = np.array(
             [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ("slot_end_pos", "slot_end_neg")]
@@ -350,10 +361,26 @@ class Expert:
         axes_local = np.stack([R[0].T @ a, R[0].T @ u])
         fixture = st.fixture_pos
         if self.feel_first:
-            self.felt_across = self.felt_across or self.coin_on_fixture()
-            if not self.felt_across:
-                # Not touched yet: across the slot, the plate is taken to be where it was put.
-                fixture = fixture + float(n_face @ (w.fixture_nominal_pos - fixture)) * n_face
+            # Across the slot the expert never reads where the plate is: it aims where the plate was put, and
+            # after the coin's first touch tries further out each time the rim is blocked, until it dips in.
+            touching = self.coin_on_fixture()
+            self.felt_across = self.felt_across or touching
+            depth_true = float(e @ (lead - st.fixture_pos))
+            dipped = depth_true > _DIP_M
+            if dipped and self.across_hold is None:
+                self.across_hold = float(n_face @ lead)
+            blocked = touching and not dipped
+            self.rim_s = self.rim_s + 1.0 / p.command_hz if blocked else 0.0
+            if self.rim_s > _RIM_BLOCK_S:
+                # Blocked on the plate: lift off; the next try goes in a step further out.
+                self.goal = min(depth_true, 0.0) - _BACKOFF_M
+                self.retries += 1
+                self.try_k += 1
+                self.rim_s = 0.0
+                self.across_hold = None
+            nominal = float(n_face @ w.fixture_nominal_pos)
+            aim = self.across_hold if self.across_hold is not None else nominal + search_offset(self.try_k)
+            fixture = fixture + (aim - float(n_face @ fixture)) * n_face
         rel = lead - fixture
         depth = float(e @ rel)
         if self.spec.task == "pencil":
@@ -444,6 +471,15 @@ class Expert:
             step *= _MAX_STEP_RAD / norm
         self.q_cmd = w.profile.clip_to_limits(self.q_cmd + step)
         return self.q_cmd.copy()
+
+
+def search_offset(k: int) -> float:
+    """Where across the slot the feel-first coin's k-th try goes in (m from where the plate was put).
+
+    0, +d, -d, +2d, -2d, ... (d `_SEARCH_STEP_M`) out to `_SEARCH_MAX_M`, then again from 0."""
+    n = int(_SEARCH_MAX_M / _SEARCH_STEP_M + 1e-9)
+    k = k % (2 * n + 1)
+    return 0.0 if k == 0 else (1 if k % 2 else -1) * _SEARCH_STEP_M * ((k + 1) // 2)
 
 
 class DartNoise:
