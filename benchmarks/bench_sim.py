@@ -126,13 +126,16 @@ def part_probe(args, figures) -> None:
         cells = [c for c in spec.conditions() if spec.split(c) == "train"]
         conds = [c for c in cells for _ in seeds]
         all_seeds = [3000 + s for _ in cells for s in seeds]
-        # The coin's expert feels for the slot first: its side shows only after the rim meets an end (2-6 s).
-        eps = generate_batch(task, all_seeds, conds, steps=60 if task == "coin" else 20)
+        # The coin's expert feels for the slot first: its side shows only after the rim meets an end (2-6 s, later
+        # where the search across the slot takes several tries).
+        eps = generate_batch(task, all_seeds, conds, steps=100 if task == "coin" else 20)
         pairs = [(e.frames, e.ground_truth) for e in eps]
         labels = [c[axis] for c in conds]
         probes = (("tactile+joints 2 s", {}), ("tactile 2 s", {"joints": False}), ("first frame", {"seconds": 0.1}))
         if task == "coin":
-            probes += (("tactile+joints 6 s", {"seconds": 6.0}), ("tactile 6 s", {"seconds": 6.0, "joints": False}))
+            for sec in (6.0, 10.0):
+                probes += ((f"tactile+joints {sec:.0f} s", {"seconds": sec}),)
+                probes += ((f"tactile {sec:.0f} s", {"seconds": sec, "joints": False}),)
         for name, kw in probes:
             acc = perceivability(pairs, labels, groups=all_seeds, **kw)
             figures.append((f"probe {task} {axis}: {name}", acc, "accuracy", ">= 0.8" if task == "pencil" else ""))

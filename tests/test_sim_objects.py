@@ -110,6 +110,19 @@ def test_coin_expert_feels_for_the_slot_before_it_slides():
     assert left.success and right.success
 
 
+def test_coin_search_tries_alternate_sides_a_step_further_out_and_start_again():
+    """The searching expert's tries across the slot: where the plate was put, then a step further out each time,
+    alternating sides, out to three times the plate's jitter; then the search starts again."""
+    from tasa_data.sim.expert import _SEARCH_MAX_M, _SEARCH_STEP_M, search_offset
+
+    tries = [search_offset(k) / _SEARCH_STEP_M for k in range(5)]
+    np.testing.assert_allclose(tries, [0, 1, -1, 2, -2])
+    n = round(_SEARCH_MAX_M / _SEARCH_STEP_M)
+    assert max(abs(search_offset(k)) for k in range(2 * n + 1)) == pytest.approx(_SEARCH_MAX_M)
+    assert search_offset(2 * n + 1) == 0.0 and search_offset(2 * n + 2) == search_offset(1)
+    assert pytest.approx(3 * get_preset("default").place_sigma_m) == _SEARCH_MAX_M
+
+
 @pytest.mark.e2e
 def test_coin_expert_aims_where_the_slot_is_put_until_the_coin_touches_it():
     """The slot plate lands up to a few tenths of a millimetre off, more than the slot's clearance, and nothing the
