@@ -188,7 +188,6 @@ class Expert:
         # Feel-first (the coin): hold the coin where it is along the slot until it touches the fixture.
         self.feel_first = _FEEL_FIRST[self.spec.task]
         self.felt = not self.feel_first
-        self.felt_across = not self.feel_first
         self.try_k = 0  # the feel-first search's try across the slot (`search_offset`)
         self.rim_s = 0.0  # how long the rim has been at the plate without dipping in
         self.across_hold: float | None = None  # where across the slot the coin dipped in (held there)
@@ -364,7 +363,6 @@ class Expert:
             # Across the slot the expert never reads where the plate is: it aims where the plate was put, and
             # after the coin's first touch tries further out each time the rim is blocked, until it dips in.
             touching = self.coin_on_fixture()
-            self.felt_across = self.felt_across or touching
             depth_true = float(e @ (lead - st.fixture_pos))
             dipped = depth_true > _DIP_M
             if dipped and self.across_hold is None:
