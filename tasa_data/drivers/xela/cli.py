@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from tasa_data.cli import CliError, run_main
 from tasa_data.drivers.xela.driver import XelaConfig, XelaConnectionError, XelaError, XelaStream
-from tasa_data.drivers.xela.taxel_map import FingertipMap
+from tasa_data.drivers.xela.taxel_map import PER_TIP, FingertipMap
 from tasa_data.hand import AXES, HandProfile, get_profile
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,7 @@ class XelaCheckConfig:
     profile: str = "default"
     # Run against the fake XELA server on loopback instead of --xela.url.
     fake: bool = False
-    # Fake server layout ("per_tip" or "allegro368"); empty: the preset named by --xela.fingertip_map.
+    # Fake server layout (a preset of taxel_map.PRESETS); empty: the preset named by --xela.fingertip_map.
     fake_layout: str = ""
     # Show whole sensors (every taxel and the fingertip it maps to) instead of the mapped fingertips.
     scan: bool = False
@@ -297,7 +297,7 @@ def check(cfg: XelaCheckConfig) -> int:
 
     from tasa_data.drivers.xela.fake import LAYOUTS, FakeXelaServer
 
-    layout = cfg.fake_layout or (cfg.xela.fingertip_map if cfg.xela.fingertip_map in LAYOUTS else "per_tip")
+    layout = cfg.fake_layout or (cfg.xela.fingertip_map if cfg.xela.fingertip_map in LAYOUTS else PER_TIP)
     if layout not in LAYOUTS:
         raise CliError(f"unknown fake layout {layout!r}; choose from {', '.join(LAYOUTS)}")
     source = demo_press_source(profile, start_s=cfg.xela.baseline_s + 0.5)

@@ -21,7 +21,7 @@ from tasa_data.drivers.xela.protocol import (
     DEFAULT_DROPOUT_LEVEL,
     DEFAULT_MAX_MESSAGE_BYTES,
 )
-from tasa_data.drivers.xela.taxel_map import FingertipMap, XelaConfigError, XelaError, resolve_fingertip_map
+from tasa_data.drivers.xela.taxel_map import PER_TIP, FingertipMap, XelaConfigError, XelaError, resolve_fingertip_map
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
 __all__ = [
@@ -52,8 +52,8 @@ class XelaConfig:
 
     # The XELA server's websocket (xela_server's port, 5000 by default; some installations use the LAN address).
     url: str = "ws://127.0.0.1:5000"
-    # Preset name ("per_tip", "allegro368") or {tip name: {sensor: key, taxels: [indices]}}; see docs/hardware.md.
-    fingertip_map: str | dict[str, Any] = "per_tip"
+    # A preset of taxel_map.PRESETS, or {tip name: {sensor: key, taxels: [indices]}}; see docs/hardware.md.
+    fingertip_map: str | dict[str, Any] = PER_TIP
     # Seconds of frames averaged by capture_baseline() (fingers free).
     baseline_s: float = 2.0
     # A sample older than this is stale (health()["stale"]); the recorder decides what to do with it.

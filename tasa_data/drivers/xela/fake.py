@@ -3,8 +3,8 @@
 It speaks the wire protocol the real `xela_server` speaks (plain websocket, one JSON text per frame),
 so the real `XelaStream` runs against it unchanged. Values come from `source(t_monotonic_s) -> raw
 counts (tips, taxels, 3)` for the profile's fingertips (the simulated rig provides it); the default
-source is a resting sensor: x, y near 32768, a per-taxel z baseline, small noise. In the "allegro368"
-layout the fingertips sit where the "allegro368" fingertip map says, and the pads and palm rest.
+source is a resting sensor: x, y near 32768, a per-taxel z baseline, small noise. In the whole-set layout
+(`taxel_map.ALLEGRO_SET`) the fingertips sit where that fingertip map says, and the pads and palm rest.
 
 Faults: `stall(seconds)` (no frames, connection kept), `disconnect_clients()`, and
 `inject(kind, n)` for "malformed" (bad JSON), "wrong_count" (a taxel's values missing),
@@ -27,7 +27,14 @@ import numpy.typing as npt
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
-from tasa_data.drivers.xela.taxel_map import PRESETS, FingertipMap, allegro368_total_taxels, resolve_fingertip_map
+from tasa_data.drivers.xela.taxel_map import (
+    ALLEGRO_SET,
+    PER_TIP,
+    PRESETS,
+    FingertipMap,
+    allegro368_total_taxels,
+    resolve_fingertip_map,
+)
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
 
 log = logging.getLogger(__name__)
@@ -78,7 +85,7 @@ class FakeXelaServer:
 
     def __init__(
         self,
-        layout: str = "per_tip",
+        layout: str = PER_TIP,
         rate_hz: float = 100.0,
         source: Source | None = None,
         profile: HandProfile = DEFAULT_PROFILE,
@@ -106,7 +113,7 @@ class FakeXelaServer:
         self.oversized_bytes = OVERSIZED_BYTES
         self.source = source or resting_source(profile, seed)
         self.fingertip_map: FingertipMap = resolve_fingertip_map(layout, profile)
-        n_sensor_taxels = allegro368_total_taxels(profile) if layout == "allegro368" else profile.taxels_per_tip
+        n_sensor_taxels = allegro368_total_taxels(profile) if layout == ALLEGRO_SET else profile.taxels_per_tip
         self._sensor_taxels = {key: n_sensor_taxels for key in self.fingertip_map.sensors}
         self._rest = {key: resting_counts(n, seed + i) for i, (key, n) in enumerate(self._sensor_taxels.items())}
 

@@ -28,7 +28,9 @@ import numpy.typing as npt
 from tasa_data.drivers.errors import DriverConfigError, DriverError
 from tasa_data.hand import ALLEGRO_FINGERS, AXES, DEFAULT_PROFILE, HandProfile
 
-PRESETS: tuple[str, ...] = ("per_tip", "allegro368")
+# The preset names (the second names the whole XELA Allegro set, `allegro368_total_taxels` taxels as one sensor).
+PER_TIP, ALLEGRO_SET = "per_tip", "allegro368"
+PRESETS: tuple[str, ...] = (PER_TIP, ALLEGRO_SET)
 
 # The XELA Allegro set's modules (uSkin product data): a finger pad is a 4 x 4 flat module, a palm pad
 # a 4 x 6 flat module; fingertips come from the hand profile.
@@ -222,9 +224,9 @@ def resolve_fingertip_map(
         return spec
     if isinstance(spec, str):
         text = spec.strip()
-        if text == "per_tip":
+        if text == PER_TIP:
             return per_tip_map(profile)
-        if text == "allegro368":
+        if text == ALLEGRO_SET:
             return allegro368_map(profile)
         if text.startswith("{"):
             # draccus hands a dict given on the command line over as its text (JSON or Python repr).
