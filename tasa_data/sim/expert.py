@@ -255,21 +255,24 @@ class Expert:
         """Whether the coin's rim touches one of the slot's ends (the feel-first expert's cue to slide)."""
         return self._touching(self._end_geoms, self.world.hand.is_object_geom)
 
+    def lift_off(self, depth: float) -> None:
+        """Back off to `_BACKOFF_M` before the entrance (or before where the object is) to try again."""
+        self.goal = min(depth, 0.0) - _BACKOFF_M
+        self.retries += 1
+
     def advance_goal(self, t: float, depth: float, lateral: float, tilt: float) -> float:
         """Move the wanted depth on: hold while aligning, slow near the entrance, back off when blocked."""
         p = self.preset
         dt = 1.0 / p.command_hz
         if self.goal - depth > _BLOCKED_M and -_ENTRY_ZONE_M / 2 < depth < _GUIDED_DEPTH_M:
-            self.goal = min(depth, 0.0) - _BACKOFF_M  # stuck on the rim: back off, realign, try again
-            self.retries += 1
+            self.lift_off(depth)  # stuck on the rim: back off, realign, try again
         aligned = lateral <= self.lateral_tol and tilt <= self.tilt_tol
         at_rim = self.flat and -_ENTRY_ZONE_M / 4 < depth < _GUIDED_DEPTH_M
         self.stuck_s = self.stuck_s + dt if at_rim and not aligned else 0.0
         if self.stuck_s > _STUCK_S:
             # At the entrance, out of line, for a while: the rim has caught. Lift off, realign, try again.
-            self.goal = min(depth, 0.0) - _BACKOFF_M
+            self.lift_off(depth)
             self.stuck_s = 0.0
-            self.retries += 1
         if t >= p.expert_align_s and (aligned or depth > _GUIDED_DEPTH_M):
             speed = p.expert_speed_m_s / (self.entry_slowdown if abs(depth) < _ENTRY_ZONE_M else 1.0)
             if self.flat and depth > _GUIDED_DEPTH_M and self.pads_on_fixture():
@@ -358,21 +361,20 @@ class Expert:
         m, R, _ = pinch_frames(w, w.q[None], self.fk)
         lead_local = R[0].T @ (lead - m[0])
         axes_local = np.stack([R[0].T @ a, R[0].T @ u])
+        # The depth past the entrance (the aim across the slot below moves the fixture square to e: same depth).
+        depth = float(e @ (lead - st.fixture_pos))
         fixture = st.fixture_pos
         if self.feel_first:
             # Across the slot the expert never reads where the plate is: it aims where the plate was put, and
             # after the coin's first touch tries further out each time the rim is blocked, until it dips in.
-            touching = self.coin_on_fixture()
-            depth_true = float(e @ (lead - st.fixture_pos))
-            dipped = depth_true > _DIP_M
+            dipped = depth > _DIP_M
             if dipped and self.across_hold is None:
                 self.across_hold = float(n_face @ lead)
-            blocked = touching and not dipped
+            blocked = not dipped and self.coin_on_fixture()
             self.rim_s = self.rim_s + 1.0 / p.command_hz if blocked else 0.0
             if self.rim_s > _RIM_BLOCK_S:
                 # Blocked on the plate: lift off; the next try goes in a step further out.
-                self.goal = min(depth_true, 0.0) - _BACKOFF_M
-                self.retries += 1
+                self.lift_off(depth)
                 self.try_k += 1
                 self.rim_s = 0.0
                 self.across_hold = None
@@ -380,7 +382,6 @@ class Expert:
             aim = self.across_hold if self.across_hold is not None else nominal + search_offset(self.try_k)
             fixture = fixture + (aim - float(n_face @ fixture)) * n_face
         rel = lead - fixture
-        depth = float(e @ rel)
         if self.spec.task == "pencil":
             lateral = float(np.linalg.norm(rel - (e @ rel) * e))
             tilt = float(np.arccos(np.clip(a @ e, -1.0, 1.0)))
