@@ -124,9 +124,36 @@ def test_predict_step_pairs_the_command_in_force_as_the_closed_loop_rollout_does
 
 
 @pytest.mark.parametrize("variant", ["rt_self", "rt_ext"])
-def test_batched_closed_loop_rollout_equals_the_step_loop_with_its_gradients(st_paths, variant):
-    # mix = 1 with predicted self-touch takes the batched path (_rollout_closed); mix just below 1 the loop.
+def test_training_rollout_feeds_the_fcn_what_deployment_feeds_it(st_paths, variant):
+    # The paper's s_hat_{t+1} = f(q_hat_{t+1}, q_hat_des): the teacher-forced training rollout (sensors fed, the
+    # model's own command into the FCN) computes exactly the ticks a deployed policy computes from the same
+    # sensors, and the demonstration's commands after the first tick reach none of its outputs.
     policy = make(st_paths, variant).eval()
+    q, T, c = torch.rand(2, 6, 8) * 2 - 1, torch.rand(2, 6, 180) * 2 - 1, torch.rand(2, 6, 8) * 2 - 1
+    y = policy.rollout(q, T, c)
+    other = c.clone()
+    other[:, 1:] = torch.rand(2, 5, 8) * 2 - 1
+    torch.testing.assert_close(policy.rollout(q, T, other), y, rtol=0, atol=0)
+    policy.reset()
+    ticks = [policy.predict_step({"observation.state": q[:, 0], "observation.tactile": T[:, 0], "action": c[:, 0]})]
+    ticks += [policy.predict_step({"observation.state": q[:, t], "observation.tactile": T[:, t]}) for t in range(1, 6)]
+    torch.testing.assert_close(torch.stack([s["action"] for s in ticks], 1), policy.split(y)[2], rtol=1e-4, atol=1e-5)
+    # `recorded` teacher-forces the FCN's command half with the demonstration instead.
+    recorded = make(st_paths, variant, selftouch_command="recorded").eval()
+    recorded.load_state_dict(policy.state_dict())
+    assert not torch.allclose(recorded.rollout(q, T, other), recorded.rollout(q, T, c))
+
+
+def test_unknown_selftouch_command_is_refused():
+    with pytest.raises(ValueError, match="selftouch_command"):
+        TasaMotionConfig(device="cpu", push_to_hub=False, selftouch_command="leader")
+
+
+@pytest.mark.parametrize("command", ["predicted", "recorded"])
+@pytest.mark.parametrize("variant", ["rt_self", "rt_ext"])
+def test_batched_closed_loop_rollout_equals_the_step_loop_with_its_gradients(st_paths, variant, command):
+    # mix = 1 with predicted self-touch takes the batched path (_rollout_closed); mix just below 1 the loop.
+    policy = make(st_paths, variant, selftouch_command=command).eval()
     q, T, c = torch.rand(3, 7, 8) * 2 - 1, torch.rand(3, 7, 180) * 2 - 1, torch.rand(3, 7, 8) * 2 - 1
     grads = []
     for mix in (1.0, 1.0 - 1e-7):

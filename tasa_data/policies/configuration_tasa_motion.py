@@ -17,6 +17,7 @@ from tasa_data.hand import MOTION_VARIANTS
 from tasa_data.policies.configuration_tasa_selftouch import HandFields, check_minmax
 
 SELFTOUCH_SOURCES = ("predicted", "measured")
+SELFTOUCH_COMMANDS = ("predicted", "recorded")
 
 
 def _default_minmax() -> dict[str, NormalizationMode]:
@@ -40,9 +41,12 @@ class TasaMotionConfig(HandFields, PreTrainedConfig):
     selftouch_pairing: str | None = None
     # "predicted": s_hat_{t+1} = FCN(q_hat_{t+1}, the command in force at t+1) on the model's own predicted
     # joints (the paper's closed loop); "measured": s_hat_t = FCN(q_t, the command in force at t) on the sensors.
-    # The command in force at t+1 is the one emitted at t: recorded action[t+1] under teacher forcing, the
-    # policy's own q_hat_cmd_{t+1} at inference (docs/training.md, "Command pairing").
     selftouch_source: str = "predicted"
+    # The command in force at t+1 (the one emitted at t) that the closed loop's FCN gets while training:
+    # "predicted", the model's own q_hat_cmd_{t+1}, as the paper's s_hat_{t+1} = f(q_hat_{t+1}, q_hat_des) and as
+    # at inference; "recorded", the demonstration's action[t+1] (teacher-forced; inference still feeds the
+    # model's own command, so training and deployment then differ). docs/training.md, "Command pairing".
+    selftouch_command: str = "predicted"
     # Loss weights per modality of the next-step prediction.
     tactile_loss_weight: float = 1.0
     state_loss_weight: float = 1.0
@@ -65,6 +69,8 @@ class TasaMotionConfig(HandFields, PreTrainedConfig):
             raise ValueError(f"tasa_motion: variant {self.variant!r} must be one of {MOTION_VARIANTS}")
         if self.selftouch_source not in SELFTOUCH_SOURCES:
             raise ValueError(f"tasa_motion: selftouch_source must be one of {SELFTOUCH_SOURCES}")
+        if self.selftouch_command not in SELFTOUCH_COMMANDS:
+            raise ValueError(f"tasa_motion: selftouch_command must be one of {SELFTOUCH_COMMANDS}")
         for name in ("train_mix", "inference_mix"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"tasa_motion: {name} must be in [0, 1], got {getattr(self, name)}")

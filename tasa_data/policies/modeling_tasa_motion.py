@@ -2,8 +2,9 @@
 
 A frozen self-touch FCN (copied in from a tasa_selftouch checkpoint, no gradient, always in eval mode)
 closes the loop: s_hat_{t+1} = FCN(q_hat_{t+1}, the command in force at t+1), a differentiable forward model
-of self-contact. The command in force at t+1 is the one emitted at tick t: the recorded action[t+1] under
-teacher forcing, the policy's own q_hat_cmd_{t+1} at inference (it is what the policy sends at t).
+of self-contact. The command in force at t+1 is the one emitted at tick t: the policy's own q_hat_cmd_{t+1},
+in training as at inference (the paper's s_hat_{t+1} = f(q_hat_{t+1}, q_hat_des)); `selftouch_command=recorded`
+feeds the demonstration's action[t+1] while training instead.
 Batches are lerobot-normalised sequences (B, L, dim); `select_action` runs one tick at a time at 10 Hz and
 keeps the recurrent state across calls until `reset()`.
 """
@@ -379,23 +380,24 @@ class TasaMotionPolicy(PreTrainedPolicy):
             outs.append(y)
             t_pred, q_pred, c_pred = self.split(y)
             if closed_selftouch and t + 1 < L:
-                # The command in force at t+1 is the one emitted now: recorded action[t+1], blended with the
-                # model's own q_hat_cmd_{t+1} as the sensors are (at mix = 0 exactly what predict_step uses).
-                in_force = command[:, t + 1]
-                if mix < 1.0:
-                    in_force = mix * in_force + (1 - mix) * c_pred
+                # The command in force at t+1 is the one emitted now: the model's own q_hat_cmd_{t+1} (what
+                # predict_step uses), or under `recorded` action[t+1] blended with it as the sensors are.
+                in_force = c_pred
+                if self.config.selftouch_command == "recorded":
+                    in_force = command[:, t + 1] if mix >= 1.0 else mix * command[:, t + 1] + (1 - mix) * c_pred
                 s_next = self.selftouch_of(q_pred, in_force)
         return torch.stack(outs, dim=1)
 
     def _rollout_closed(self, q: Tensor, tactile: Tensor, command: Tensor) -> Tensor:
-        """Teacher forcing with the closed self-touch loop: s_hat_{t+1} = FCN(q_hat_{t+1}, action[t+1]).
+        """Teacher forcing with the closed self-touch loop: s_hat_{t+1} = FCN(q_hat_{t+1}, q_hat_cmd_{t+1})
+        (under `selftouch_command=recorded`, FCN(q_hat_{t+1}, action[t+1])).
 
         Everything known in advance is computed for the whole sequence at once: the LSTM's input gates from
-        q and T, the FCN's command half, the scaler chains (folded into the weights). What stays sequential
-        is what depends on h: per tick one decoder layer, the FCN (its first layer folded with the decoder's
-        q_hat rows) and one `torch.lstm_cell`; the decoder's second layer then runs once over all ticks on the
-        first layer's activations kept from the loop (not recomputed). Equals the step-by-step loop (tested);
-        the FCN stays frozen (its weights are constants here).
+        q and T, the scaler chains (folded into the weights), under `recorded` the FCN's command half. What
+        stays sequential is what depends on h: per tick one decoder layer, the FCN (its first layer folded
+        with the decoder's q_hat and q_hat_cmd rows) and one `torch.lstm_cell`; the decoder's second layer
+        then runs once over all ticks on the first layer's activations kept from the loop (not recomputed).
+        Equals the step-by-step loop (tested); the FCN stays frozen (its weights are constants here).
         """
         st = self.selftouch
         assert st is not None
@@ -417,8 +419,14 @@ class TasaMotionPolicy(PreTrainedPolicy):
         x_pre = (q @ w_q.t() + tactile @ w_t.t()) + (cell.bias_ih + cell.bias_hh + w_s @ plan.s_shift)
         (wd1, bd1), (wd2, bd2) = [(m.weight, m.bias) for m in self.decoder if isinstance(m, nn.Linear)]
         wd2q, bd2q = wd2[nt : nt + n], bd2[nt : nt + n]
-        m_fold = w1q @ wd2q  # FCN layer 1 on q_hat = its q half times the decoder's q_hat rows
-        c_pre = command @ w1c.t() + (b1 + w1q @ bd2q)
+        # FCN layer 1 on q_hat = its q half times the decoder's q_hat rows; on q_hat_cmd likewise
+        m_fold = w1q @ wd2q
+        if self.config.selftouch_command == "recorded":
+            c_pre = command @ w1c.t() + (b1 + w1q @ bd2q)
+        else:
+            wd2c, bd2c = wd2[nt + n :], bd2[nt + n :]
+            m_fold = m_fold + w1c @ wd2c
+            c_pre = (b1 + w1q @ bd2q + w1c @ bd2c).expand(B, L, -1)
         rest = plan.fcn[1:]
         # unbind once: slicing x_pre[:, t] per tick would make backward add L full-size zero gradients
         x_ticks, c_ticks = x_pre.unbind(1), c_pre.unbind(1)

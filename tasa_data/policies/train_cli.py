@@ -98,6 +98,9 @@ class MotionArgs(CommonArgs):
     selftouch: SelftouchPath = field(default_factory=SelftouchPath)
     # "predicted": s_hat from the frozen FCN on the predicted joints (paper); "measured": on the sensors.
     selftouch_source: str = "predicted"
+    # The command the closed loop's FCN gets while training: "predicted", the model's own (paper, as deployed);
+    # "recorded", the demonstration's.
+    selftouch_command: str = "predicted"
     tactile_loss_weight: float = 1.0
     state_loss_weight: float = 1.0
     action_loss_weight: float = 1.0
@@ -219,6 +222,7 @@ def run_motion(cfg: MotionArgs) -> int:
             variant=cfg.variant,
             selftouch_path=cfg.selftouch.path or None,
             selftouch_source=cfg.selftouch_source,
+            selftouch_command=cfg.selftouch_command,
             tactile_loss_weight=cfg.tactile_loss_weight,
             state_loss_weight=cfg.state_loss_weight,
             action_loss_weight=cfg.action_loss_weight,
