@@ -63,6 +63,20 @@ def test_the_preset_reaches_every_simulated_step_and_names_the_run(tmp_path, mon
         build_plan(ReproduceConfig(out=str(tmp_path), quick=True, preset="windy"))
 
 
+def test_demonstrations_per_cell_override_every_task_and_the_resume_command(tmp_path):
+    from tasa_data.cli import CliError
+    from tasa_data.evaluation.reproduce.cli import ReproduceConfig, build_plan, resume_command
+
+    cfg = ReproduceConfig(out=str(tmp_path), tasks=["coin"], motion_epochs=1000, demos_per_cell=30)
+    plan = build_plan(cfg)
+    assert list(plan.tasks) == ["coin"]
+    assert plan.tasks["coin"].demos_per_cell == 30 and plan.tasks["coin"].motion_epochs == 1000
+    assert "--demos_per_cell=30" in resume_command(cfg)
+    assert build_plan(ReproduceConfig(out=str(tmp_path))).tasks["coin"].demos_per_cell == 10
+    with pytest.raises(CliError, match="demos_per_cell"):
+        build_plan(ReproduceConfig(out=str(tmp_path), demos_per_cell=-1))
+
+
 def test_bare_boolean_flags_are_switched_on():
     argv = eval_cli.bare_flags(["--out", "x", "--quick", "--fresh"], eval_cli.ReproduceConfig)
     assert argv == ["--out", "x", "--quick=true", "--fresh=true"]

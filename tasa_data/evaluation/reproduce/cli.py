@@ -37,6 +37,8 @@ class ReproduceConfig:
     motion_epochs: int = 0
     # Override the trials per cell per variant (0: keep; the paper: 10).
     trials: int = 0
+    # Override the demonstrations per training cell (0: keep; the full size: 10).
+    demos_per_cell: int = 0
     # Simulator preset of every episode and trial: default, hard or varied_grip (a grasp that varies by trial).
     preset: str = "default"
     log_level: str = "WARNING"
@@ -70,12 +72,16 @@ def build_plan(cfg: ReproduceConfig):
         plan.tasks = {t: plan.tasks.get(t, every[t]) for t in cfg.tasks}
     if cfg.trials:
         plan.tasks = {t: replace(s, trials=cfg.trials) for t, s in plan.tasks.items()}
+    if cfg.demos_per_cell < 0:
+        raise CliError(f"--demos_per_cell={cfg.demos_per_cell}: give a count of demonstrations (0 keeps the size's)")
+    if cfg.demos_per_cell:
+        plan.tasks = {t: replace(s, demos_per_cell=cfg.demos_per_cell) for t, s in plan.tasks.items()}
     return plan
 
 
 def resume_command(cfg: ReproduceConfig) -> str:
     args = [f"--out={cfg.out}", f"--size={'quick' if cfg.quick else cfg.size}"]
-    for name in ("workers", "selftouch_epochs", "motion_epochs", "trials"):
+    for name in ("workers", "selftouch_epochs", "motion_epochs", "trials", "demos_per_cell"):
         if getattr(cfg, name):
             args.append(f"--{name}={getattr(cfg, name)}")
     if cfg.tasks:
