@@ -32,7 +32,7 @@ from tasa_data.drivers.xela.taxel_map import resolve_fingertip_map
 from tasa_data.hand import DEFAULT_PROFILE
 
 STREAM_HZ = 100.0
-LAYOUT_NAMES = {"per_tip": "two-sensor", "allegro368": "368-taxel"}
+LAYOUT_NAMES = {"per_tip": "two-sensor", "allegro_set": "368-taxel"}
 
 _SERVER_CHILD = """
 import sys

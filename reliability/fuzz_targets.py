@@ -391,7 +391,7 @@ def allegro_fake_rx_target(profile: HandProfile = DEFAULT_PROFILE) -> Target:
 # ----------------------------------------------------------------------------------------------------------
 # XELA
 # ----------------------------------------------------------------------------------------------------------
-_XELA_VARIANTS = {ord("P"): ("per_tip", False), ord("C"): ("per_tip", True), ord("A"): ("allegro368", False)}
+_XELA_VARIANTS = {ord("P"): ("per_tip", False), ord("C"): ("per_tip", True), ord("A"): ("allegro_set", False)}
 
 
 def xela_seeds(profile: HandProfile = DEFAULT_PROFILE) -> list[bytes]:

@@ -144,12 +144,12 @@ def test_clamp_pwm_of_infinity_is_the_cap():
 # ----- XELA -----
 @pytest.fixture(scope="module")
 def xela_servers():
-    return {layout: FakeXelaServer(layout=layout) for layout in ("per_tip", "allegro368")}
+    return {layout: FakeXelaServer(layout=layout) for layout in ("per_tip", "allegro_set")}
 
 
 @SOME
 @given(
-    layout=st.sampled_from(("per_tip", "allegro368")),
+    layout=st.sampled_from(("per_tip", "allegro_set")),
     counts=st.lists(st.integers(2, 0xFFFF), min_size=DEFAULT_PROFILE.n_tactile, max_size=DEFAULT_PROFILE.n_tactile),
     counter=st.integers(0, 2**40),
     as_bytes=st.booleans(),

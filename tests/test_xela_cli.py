@@ -32,7 +32,7 @@ def test_one_shot_check_shows_the_pressed_taxel(capsys):
 
 
 def test_scan_labels_whole_sensor_taxels_with_their_tip(capsys):
-    fmap = resolve_fingertip_map("allegro368", P)
+    fmap = resolve_fingertip_map("allegro_set", P)
     flat = fmap.sources[0].taxels[PRESSED]
     # The fake's demo press runs on wall-clock time; on a loaded machine a one-shot window can fall
     # outside it, so allow a few tries (the labelling itself is deterministic).
@@ -41,7 +41,7 @@ def test_scan_labels_whole_sensor_taxels_with_their_tip(capsys):
             [
                 "--fake=true",
                 "--scan=true",
-                "--xela.fingertip_map=allegro368",
+                "--xela.fingertip_map=allegro_set",
                 "--duration_s=1.0",
                 "--xela.baseline_s=0.3",
                 "--log-level=WARNING",

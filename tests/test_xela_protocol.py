@@ -18,9 +18,9 @@ from tasa_data.drivers.xela.taxel_map import (
     PALM_PAD_TAXELS,
     PALM_PADS,
     XelaConfigError,
-    allegro368_groups,
-    allegro368_map,
-    allegro368_total_taxels,
+    allegro_set_groups,
+    allegro_set_map,
+    allegro_set_total_taxels,
     resolve_fingertip_map,
 )
 from tasa_data.hand import ALLEGRO_FINGERS, DEFAULT_PROFILE, FOUR_FINGER_PROFILE
@@ -144,24 +144,24 @@ def test_bytes_messages_are_accepted():
 
 
 # ----- the 368-taxel single-sensor preset -----
-def test_allegro368_size_is_the_published_set():
+def test_allegro_set_size_is_the_published_set():
     n_tips = len(ALLEGRO_FINGERS)
     n_finger_pads = sum(PADS_PER_FINGER.values())
     assert n_finger_pads == 11 and PALM_PADS == 3
     expected = n_tips * P.taxels_per_tip + n_finger_pads * PAD_TAXELS + PALM_PADS * PALM_PAD_TAXELS
-    assert allegro368_total_taxels(P) == expected
-    groups = allegro368_groups(P)
+    assert allegro_set_total_taxels(P) == expected
+    groups = allegro_set_groups(P)
     assert groups["thumb"][0] == 0  # the thumb group opens the flat order
 
 
-def test_allegro368_preset_picks_the_documented_taxels():
-    total = allegro368_total_taxels(FOUR_FINGER_PROFILE)
+def test_allegro_set_preset_picks_the_documented_taxels():
+    total = allegro_set_total_taxels(FOUR_FINGER_PROFILE)
     flat = np.zeros((total, 3), dtype=np.int64)
     flat[:, 0] = np.arange(total)  # x encodes the flat taxel index
     flat[:, 1] = 32768
     flat[:, 2] = 30000
     text = frame_text({"1": sensor_obj("1", flat)})
-    fmap = resolve_fingertip_map("allegro368", FOUR_FINGER_PROFILE)
+    fmap = resolve_fingertip_map("allegro_set", FOUR_FINGER_PROFILE)
     frame = parse_frame(text, fmap, FOUR_FINGER_PROFILE)
     n = FOUR_FINGER_PROFILE.taxels_per_tip
     thumb_group = n + PADS_PER_FINGER["thumb"] * PAD_TAXELS
@@ -179,17 +179,17 @@ def test_allegro368_preset_picks_the_documented_taxels():
     assert fmap.label("1", 0) == "thumb_tip t00"
     assert fmap.label("1", total - 1) is None  # the last palm taxel belongs to no tip
     # The default profile (index + thumb) reads the same places.
-    two = parse_frame(text, "allegro368", P)
+    two = parse_frame(text, "allegro_set", P)
     np.testing.assert_array_equal(two.raw[P.tip_names.index("thumb_tip"), :, 0], np.arange(n))
 
 
-def test_allegro368_alternatives_are_arguments():
-    last = allegro368_map(P, tip_first=False)
+def test_allegro_set_alternatives_are_arguments():
+    last = allegro_set_map(P, tip_first=False)
     thumb = last.sources[P.tip_names.index("thumb_tip")]
-    group_stop = allegro368_groups(P)["thumb"][1]
+    group_stop = allegro_set_groups(P)["thumb"][1]
     assert thumb.taxels == tuple(range(group_stop - P.taxels_per_tip, group_stop))
     with pytest.raises(XelaConfigError):
-        allegro368_map(P, group_order=("thumb", "index"))
+        allegro_set_map(P, group_order=("thumb", "index"))
 
 
 # ----- fingertip map validation -----

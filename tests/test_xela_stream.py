@@ -105,7 +105,7 @@ def test_values_decoded_per_tip_and_taxel(server):
         assert [t.name for t in threading.enumerate()].count("xela-client") == 1
 
 
-@pytest.mark.parametrize("layout", ["per_tip", "allegro368"])
+@pytest.mark.parametrize("layout", ["per_tip", "allegro_set"])
 def test_hex_and_integer_paths_agree_over_the_wire(layout):
     src = SwitchableSource(pattern())
     seen = {}
@@ -118,11 +118,11 @@ def test_hex_and_integer_paths_agree_over_the_wire(layout):
     np.testing.assert_array_equal(seen["data"], pattern())
 
 
-def test_allegro368_preset_picks_the_tips_out_of_the_whole_set(source):
+def test_allegro_set_preset_picks_the_tips_out_of_the_whole_set(source):
     # The fake fills pads and palm with other resting values: a wrong pick would read those.
     with (
-        FakeXelaServer(layout="allegro368", source=source) as srv,
-        stream_for(srv.url, fingertip_map="allegro368") as stream,
+        FakeXelaServer(layout="allegro_set", source=source) as srv,
+        stream_for(srv.url, fingertip_map="allegro_set") as stream,
     ):
         np.testing.assert_array_equal(stream.latest().raw, pattern())
 
@@ -292,8 +292,8 @@ def test_a_message_over_the_connection_limit_drops_the_connection_then_reconnect
 
 
 def test_every_frame_oversized_gives_no_sample_and_no_error(source):
-    with FakeXelaServer(layout="allegro368", source=source) as srv:
-        stream = stream_for(srv.url, fingertip_map="allegro368", max_message_bytes=2000)
+    with FakeXelaServer(layout="allegro_set", source=source) as srv:
+        stream = stream_for(srv.url, fingertip_map="allegro_set", max_message_bytes=2000)
         stream.connect(wait=False)
         try:
             wait_for(lambda: stream.health()["rejected"]["too_large"] >= 1, what="a too_large rejection")

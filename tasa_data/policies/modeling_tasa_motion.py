@@ -383,8 +383,8 @@ class TasaMotionPolicy(PreTrainedPolicy):
                 # The command in force at t+1 is the one emitted now: the model's own q_hat_cmd_{t+1} (what
                 # predict_step uses), or under `recorded` action[t+1] blended with it as the sensors are.
                 in_force = c_pred
-                if self.config.selftouch_command == "recorded":
-                    in_force = command[:, t + 1] if mix >= 1.0 else mix * command[:, t + 1] + (1 - mix) * c_pred
+                if self.config.selftouch_command == "recorded":  # this loop runs only with mix < 1
+                    in_force = mix * command[:, t + 1] + (1 - mix) * c_pred
                 s_next = self.selftouch_of(q_pred, in_force)
         return torch.stack(outs, dim=1)
 

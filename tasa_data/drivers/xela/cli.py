@@ -7,7 +7,7 @@ fingertip it maps to or "-"), which is how to find the right taxels of a single-
 `--fake=true` runs against the fake server (a press wanders over the tips); `--duration_s` makes it a
 one-shot check that prints one report and exits 0 when frames arrived.
 
-    tasa-xela --xela.url=ws://127.0.0.1:5000 --xela.fingertip_map=allegro368
+    tasa-xela --xela.url=ws://127.0.0.1:5000 --xela.fingertip_map=allegro_set
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ from tasa_data.drivers.xela.taxel_map import (
     PER_TIP,
     PRESETS,
     FingertipMap,
-    allegro368_total_taxels,
+    allegro_set_total_taxels,
     resolve_fingertip_map,
 )
 from tasa_data.hand import AXES, DEFAULT_PROFILE, HandProfile
@@ -113,7 +113,7 @@ class FakeXelaServer:
         self.oversized_bytes = OVERSIZED_BYTES
         self.source = source or resting_source(profile, seed)
         self.fingertip_map: FingertipMap = resolve_fingertip_map(layout, profile)
-        n_sensor_taxels = allegro368_total_taxels(profile) if layout == ALLEGRO_SET else profile.taxels_per_tip
+        n_sensor_taxels = allegro_set_total_taxels(profile) if layout == ALLEGRO_SET else profile.taxels_per_tip
         self._sensor_taxels = {key: n_sensor_taxels for key in self.fingertip_map.sensors}
         self._rest = {key: resting_counts(n, seed + i) for i, (key, n) in enumerate(self._sensor_taxels.items())}
 

@@ -6,11 +6,11 @@ a sensor key and the list of its taxel indices inside that sensor, in the profil
 
 Presets (configuration, not code paths; write an explicit map when a rig differs):
 - "per_tip": one sensor per fingertip, keys "1".."N" in profile tip order, taxels 0..n-1.
-- "allegro368": the whole XELA Allegro set arrives as ONE sensor "1" (4 fingertips, 11 finger pads,
+- "allegro_set": the whole XELA Allegro set arrives as ONE sensor "1" (4 fingertips, 11 finger pads,
   3 palm pads). The flat order is not public, so this preset is an ASSUMPTION, checked with
   `tasa-xela` by pressing each tip: the set is taken as contiguous groups, thumb first
   (tip + 2 pads: flat taxels 0..61, the tip being the first block), then index, middle and ring
-  (tip + 3 pads each, tip first), then the 3 palm pads. `allegro368_map(...)` takes the group order
+  (tip + 3 pads each, tip first), then the 3 palm pads. `allegro_set_map(...)` takes the group order
   and the tip's place in its group as arguments, for the two most likely alternatives.
 """
 
@@ -28,8 +28,8 @@ import numpy.typing as npt
 from tasa_data.drivers.errors import DriverConfigError, DriverError
 from tasa_data.hand import ALLEGRO_FINGERS, AXES, DEFAULT_PROFILE, HandProfile
 
-# The preset names (the second names the whole XELA Allegro set, `allegro368_total_taxels` taxels as one sensor).
-PER_TIP, ALLEGRO_SET = "per_tip", "allegro368"
+# The preset names (the second names the whole XELA Allegro set, `allegro_set_total_taxels` taxels as one sensor).
+PER_TIP, ALLEGRO_SET = "per_tip", "allegro_set"
 PRESETS: tuple[str, ...] = (PER_TIP, ALLEGRO_SET)
 
 # The XELA Allegro set's modules (uSkin product data): a finger pad is a 4 x 4 flat module, a palm pad
@@ -40,7 +40,7 @@ PALM_PADS = 3
 # Pads per finger below the tip: the thumb has one joint segment fewer covered.
 PADS_PER_FINGER: dict[str, int] = {"thumb": 2, "index": 3, "middle": 3, "ring": 3}
 # Assumed flat group order of the single-sensor set (the thumb group is known to come first).
-ALLEGRO368_GROUP_ORDER: tuple[str, ...] = ("thumb", "index", "middle", "ring")
+ALLEGRO_SET_GROUP_ORDER: tuple[str, ...] = ("thumb", "index", "middle", "ring")
 
 
 class XelaError(DriverError):
@@ -143,12 +143,13 @@ def per_tip_map(profile: HandProfile = DEFAULT_PROFILE) -> FingertipMap:
     )
 
 
-def allegro368_groups(
-    profile: HandProfile = DEFAULT_PROFILE, group_order: Sequence[str] = ALLEGRO368_GROUP_ORDER
+def allegro_set_groups(
+    profile: HandProfile = DEFAULT_PROFILE, group_order: Sequence[str] = ALLEGRO_SET_GROUP_ORDER
 ) -> dict[str, tuple[int, int]]:
     """Flat (start, stop) of each finger group (tip + pads) and of "palm" in the single-sensor set."""
     if sorted(group_order) != sorted(ALLEGRO_FINGERS):
-        raise XelaConfigError(f"allegro368 group order {tuple(group_order)!r} must list each of {ALLEGRO_FINGERS} once")
+        order = tuple(group_order)
+        raise XelaConfigError(f"allegro_set group order {order!r} must list each of {ALLEGRO_FINGERS} once")
     groups: dict[str, tuple[int, int]] = {}
     start = 0
     for finger in group_order:
@@ -159,22 +160,22 @@ def allegro368_groups(
     return groups
 
 
-def allegro368_total_taxels(profile: HandProfile = DEFAULT_PROFILE) -> int:
+def allegro_set_total_taxels(profile: HandProfile = DEFAULT_PROFILE) -> int:
     """Taxels in the single-sensor Allegro set (fingertips + finger pads + palm pads)."""
-    return allegro368_groups(profile)["palm"][1]
+    return allegro_set_groups(profile)["palm"][1]
 
 
-def allegro368_map(
+def allegro_set_map(
     profile: HandProfile = DEFAULT_PROFILE,
-    group_order: Sequence[str] = ALLEGRO368_GROUP_ORDER,
+    group_order: Sequence[str] = ALLEGRO_SET_GROUP_ORDER,
     tip_first: bool = True,
     sensor: str = "1",
 ) -> FingertipMap:
-    """Preset "allegro368" (an assumption; see the module docstring): each tip a contiguous block.
+    """Preset "allegro_set" (an assumption; see the module docstring): each tip a contiguous block.
 
     tip_first: the tip is the first block of its finger group (else the last, after the pads).
     """
-    groups = allegro368_groups(profile, group_order)
+    groups = allegro_set_groups(profile, group_order)
     n = profile.taxels_per_tip
     sources = []
     for tip in profile.fingertips:
@@ -227,7 +228,7 @@ def resolve_fingertip_map(
         if text == PER_TIP:
             return per_tip_map(profile)
         if text == ALLEGRO_SET:
-            return allegro368_map(profile)
+            return allegro_set_map(profile)
         if text.startswith("{"):
             # draccus hands a dict given on the command line over as its text (JSON or Python repr).
             try:
