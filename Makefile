@@ -3,6 +3,8 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Free space a new .venv needs (torch's CUDA build alone is about 4 GB; the whole venv about 6.3 GB).
+MIN_FREE_GB ?= 7
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
@@ -12,16 +14,17 @@ export PYTHONDONTWRITEBYTECODE := 1
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml tools/find-python.sh
+$(STAMP): pyproject.toml tools/find-python.sh tools/check-disk.sh
 	@set -eo pipefail; \
 	if [ ! -x $(PY) ] || ! $(PY) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then \
 	  base=$$(tools/find-python.sh) || exit 1; \
+	  tools/check-disk.sh . $(MIN_FREE_GB) || exit 1; \
 	  echo "creating $(VENV) with $$base"; \
 	  rm -rf $(VENV); "$$base" -m venv $(VENV); \
 	fi; \
 	$(PY) -m pip install -q --upgrade pip 2>&1 | { grep -v 'is ignored: it is neither' || true; }; \
 	echo "installing tasa-data and its dependencies (first time: torch arrives with lerobot, a few GB)"; \
-	$(PY) -m pip install -q -e '.[dev]' 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory' || true; }; \
+	PIP_NO_CACHE_DIR=1 $(PY) -m pip install -q -e '.[dev]' 2>&1 | { grep -v 'is ignored: it is neither a file nor a directory' || true; }; \
 	$(PY) -c 'import tasa_data, lerobot' || { echo "install incomplete: see the pip output above"; exit 1; }; \
 	touch $(STAMP)
 
