@@ -124,6 +124,9 @@ def test_quick_reproduce_writes_the_report_and_resumes_after_a_failure(tmp_path,
     assert re.search(r"\| -20 \| \d/2 \| \d/2 \|", report)
     assert re.search(r"Fisher exact \(RT only vs RT\+Self, two-sided\): p = [\d.e-]+", report)
     assert re.search(r"\| \*\*all tasks\*\* \| \d/4 = \d+% \[\d+-\d+%\]", report)
+    # Each training run with its optimiser steps and whether its loss had flattened.
+    assert re.search(r"\| self-touch FCN \| \d+ \| \d+ \| \d+ \| \d+ \| \d\.\d{5} \| ", report)
+    assert re.search(r"\| pencil RT\+Self \| \d+ \| \d+ \| \d+ \| \d+ \| \d\.\d{5} \| ", report)
     # r per tip (summed trace, all channels, Fz) and the PCA separation scores.
     assert re.search(r"\| index_tip \| -?\d\.\d{3} \[", report) and re.search(r"\| thumb_tip \| -?\d\.\d{3} \[", report)
     assert re.search(r"\| pencil \| Case A \(RT\) \| 4 \| 2 \| -?\d\.\d{3} \|", report)

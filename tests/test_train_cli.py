@@ -39,6 +39,9 @@ def test_short_selftouch_run_beats_the_mean_predictor_on_held_out_episodes(train
     assert m["val_frames"] == 120 and m["train_frames"] == 480
     assert m["final_val_loss"] < 0.5 * m["val_mean_predictor"], m
     assert [h["epoch"] for h in m["history"] if "val_loss" in h] == [40, 80, 120]
+    # The loss trend over the last 12 epochs against the 12 before, for the "cut while still learning" warning.
+    c = m["convergence"]
+    assert c["tail_epochs"] == 12 and isinstance(c["still_improving"], bool) and c["loss_last"] > 0
     assert (trained / "training_curve.png").stat().st_size > 1000
     policy = TasaSelftouchPolicy.from_pretrained(trained / "pretrained_model")
     assert not policy.training and policy.config.pairing == "prev"
@@ -90,6 +93,7 @@ def test_motion_training_keeps_the_fcn_frozen_and_loads_back(dataset, trained, t
         assert torch.equal(motion.selftouch.state_dict()[k], v), k
     m = json.loads((out / "metrics.json").read_text())
     assert m["variant"] == "rt_self" and m["epochs"] == 3 and "final_val_loss" in m
+    assert m["convergence"]["still_improving"] is None  # 3 epochs: too short to tell
 
 
 @pytest.mark.e2e

@@ -21,6 +21,7 @@ import torch
 from tasa_data.datasets.loading import EpisodeArrays, load_episodes
 from tasa_data.hand import HandProfile
 from tasa_data.policies import checkpoints
+from tasa_data.policies.convergence import loss_trend, trend_message
 from tasa_data.policies.scaling import minmax_stats
 
 if TYPE_CHECKING:
@@ -493,6 +494,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
         "first_step_at": first_step_at,
         "first_step_cpu_s": first_step_cpu_s,
         "final_train_loss": last_loss,
+        "convergence": _convergence(history, opts.epochs),
         "history": history,
     }
     vals = [h for h in history if "val_loss" in h]
@@ -505,6 +507,14 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     checkpoints.write_metrics(opts.output_dir, metrics)
     checkpoints.plot_curve(opts.output_dir, history, "tasa_selftouch")
     return metrics
+
+
+def _convergence(history: list[dict[str, Any]], epochs: int) -> dict[str, Any]:
+    trend = loss_trend(history)
+    msg = trend_message(trend, epochs)
+    if msg:
+        log.warning(msg)
+    return trend
 
 
 def _selftouch_policy_class() -> type[PreTrainedPolicy]:
@@ -669,6 +679,7 @@ def train_motion(opts: RunOptions, config: Any) -> dict[str, Any]:
         "cuda_graph": graph is not None,
         "dataset_load_s": load_s,
         "final_train_loss": last_loss,
+        "convergence": _convergence(history, opts.epochs),
         "history": history,
     }
     vals = [h for h in history if "val_loss" in h]

@@ -1,8 +1,9 @@
 """report.md: every number of a reproduction in one Markdown page beside its figures.
 
-Sections: the run (command sizes, machine, load, wall time per step and in total), self-touch r per tip
-with intervals, the success table of each task in the paper's layout, the totals with Wilson intervals and
-Fisher's exact tests (per task and over tasks) beside the paper's own totals, the PCA separation scores.
+Sections: the run (command sizes, machine, load, wall time per step and in total), each training run's
+optimiser steps and whether its loss had flattened, self-touch r per tip with intervals, the success table
+of each task in the paper's layout, the totals with Wilson intervals and Fisher's exact tests (per task and
+over tasks) beside the paper's own totals, the PCA separation scores.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from tasa_data.evaluation.reproduce.selftouch import selftouch_dir
 from tasa_data.evaluation.reproduce.separation import nuisance_path, pca_dir
 from tasa_data.evaluation.reproduce.steps import Step
 from tasa_data.evaluation.reproduce.success import table_dir, totals_path
-from tasa_data.evaluation.reproduce.train import demo_outcomes
+from tasa_data.evaluation.reproduce.train import demo_outcomes, motion_run, selftouch_run
 
 # The paper's totals (method.md section 5): RT only vs RT+Self, k / n.
 PAPER_TOTALS = {"clip": ((42, 60), (57, 60)), "coin": ((61, 90), (83, 90)), "pencil": ((66, 250), (146, 250))}
@@ -135,6 +136,39 @@ def run_section(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], in
     lines.append("")
     lines.append("Per phase: " + ", ".join(f"{k} {v:.0f} s" for k, v in by_phase.items()) + ".")
     return lines
+
+
+def _trend_cell(trend: dict | None) -> str:
+    if not trend or trend.get("relative_drop") is None:
+        return "–"
+    verdict = "still falling" if trend["still_improving"] else "flat"
+    return f"{100 * trend['relative_drop']:+.1f} % ({verdict})"
+
+
+def training_section(plan: ReproducePlan) -> list[str]:
+    """Per training run: epochs, optimiser steps, wall time, final loss and the loss trend at the end."""
+    runs = [("self-touch FCN", selftouch_run(plan))]
+    runs += [(f"{task} {variant_name(v)}", motion_run(plan, task, v)) for task in plan.tasks for v in plan.variants]
+    lines = [
+        "## Training runs",
+        "",
+        "Loss trend: how much lower the mean training loss was over the last tenth of the epochs than over the "
+        "tenth before it; above 2 % the run was cut while still learning (the paper trains 20,000 and 6,000 epochs).",
+        "",
+        "| run | epochs | optimiser steps | batch | wall (s) | final training loss | loss trend at the end |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    found = False
+    for name, run in runs:
+        m = _read(run / "metrics.json")
+        if m is None:
+            continue
+        found = True
+        lines.append(
+            f"| {name} | {m['epochs']} | {m['steps']} | {m['batch_size']} | {m['wall_s_this_run']:.0f} | "
+            f"{m['final_train_loss']:.5f} | {_trend_cell(m.get('convergence'))} |"
+        )
+    return lines if found else ["## Training runs", "", "(none finished yet)"]
 
 
 def selftouch_section(plan: ReproducePlan) -> list[str]:
@@ -290,6 +324,7 @@ def write_report(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], i
             "a test bed for the pipeline, not a claim about the real tasks.",
         ],
         run_section(plan, markers, steps, info),
+        training_section(plan),
         selftouch_section(plan),
         success_section(plan),
         pca_section(plan),
