@@ -132,8 +132,10 @@ def demo_plan(out: Path) -> ReproducePlan:
         self_touch_steps=400,
         selftouch_epochs=200,
         tasks={
+            # 500 full-batch Adam steps: at 150 the loss was still falling 3.3 % per tenth of the run, from 400 on
+            # under 2 % (docs/evaluation.md, "Sizes").
             "pencil": TaskSizes(
-                demos_per_cell=3, demo_steps=80, motion_epochs=150, trials=10, trial_steps=80, cells=DEMO_PENCIL_CELLS
+                demos_per_cell=3, demo_steps=80, motion_epochs=500, trials=10, trial_steps=80, cells=DEMO_PENCIL_CELLS
             )
         },
         n_boot=300,
