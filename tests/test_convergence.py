@@ -38,3 +38,12 @@ def test_training_logs_a_warning_when_cut_while_learning(caplog):
     with caplog.at_level(logging.WARNING, logger="tasa_data.policies.training"):
         t = _convergence(_history([1.0 / (1 + i) for i in range(40)]), 40)
     assert t["still_improving"] and "still falling at the end" in caplog.text
+
+
+def test_the_report_names_each_trend():
+    from tasa_data.evaluation.reproduce.report import _trend_cell
+
+    assert _trend_cell({"relative_drop": 0.05, "still_improving": True}) == "+5.0 % (still falling)"
+    assert _trend_cell({"relative_drop": 0.01, "still_improving": False}) == "+1.0 % (flat)"
+    assert _trend_cell({"relative_drop": -0.1, "still_improving": False}) == "-10.0 % (rising)"
+    assert _trend_cell(None) == "–" and _trend_cell({"relative_drop": None}) == "–"

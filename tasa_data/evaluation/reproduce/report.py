@@ -26,6 +26,7 @@ from tasa_data.evaluation.reproduce.separation import nuisance_path, pca_dir
 from tasa_data.evaluation.reproduce.steps import Step
 from tasa_data.evaluation.reproduce.success import table_dir, totals_path
 from tasa_data.evaluation.reproduce.train import demo_outcomes, motion_run, selftouch_run
+from tasa_data.policies.convergence import STILL_IMPROVING_DROP
 
 # The paper's totals (method.md section 5): RT only vs RT+Self, k / n.
 PAPER_TOTALS = {"clip": ((42, 60), (57, 60)), "coin": ((61, 90), (83, 90)), "pencil": ((66, 250), (146, 250))}
@@ -141,7 +142,8 @@ def run_section(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], in
 def _trend_cell(trend: dict | None) -> str:
     if not trend or trend.get("relative_drop") is None:
         return "–"
-    verdict = "still falling" if trend["still_improving"] else "flat"
+    drop = trend["relative_drop"]
+    verdict = "still falling" if trend["still_improving"] else "rising" if drop < -STILL_IMPROVING_DROP else "flat"
     return f"{100 * trend['relative_drop']:+.1f} % ({verdict})"
 
 
