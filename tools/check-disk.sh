@@ -2,7 +2,7 @@
 # Refuse, with what to do, when the folder that will hold the virtual environment (and pip's temporary
 # downloads) has less free space than the install needs. Usage: check-disk.sh DIR MIN_GB
 set -u
-dir=${1:-.}; need_gb=${2:-8}
+dir=${1:-.}; need_gb=${2:-7}
 avail_kb=$(df -Pk "$dir" 2>/dev/null | awk 'NR == 2 {print $4}')
 if [ -z "$avail_kb" ]; then echo "could not read free space of $dir (df failed); installing anyway" >&2; exit 0; fi
 tmp=${TMPDIR:-/tmp}

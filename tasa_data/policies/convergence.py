@@ -39,6 +39,15 @@ def loss_trend(history: Sequence[dict[str, Any]], tail_share: float = TAIL_SHARE
     }
 
 
+def trend_verdict(trend: dict[str, Any] | None) -> str | None:
+    """ "still falling", "flat" or "rising" (a rise of more than `STILL_IMPROVING_DROP`); None when too short."""
+    if not trend or trend.get("relative_drop") is None:
+        return None
+    if trend["still_improving"]:
+        return "still falling"
+    return "rising" if trend["relative_drop"] < -STILL_IMPROVING_DROP else "flat"
+
+
 def trend_message(trend: dict[str, Any], epochs: int) -> str | None:
     """A warning for the log when the run was cut while still learning; None otherwise."""
     if not trend.get("still_improving"):

@@ -54,7 +54,9 @@ def timing_entity(stream: str) -> str:
     return f"timing/{stream}_age_ms" if stream != "tick" else "timing/tick_interval_ms"
 
 
+# Plot colours (RGB), not dimensions: the tactile channels and the joint series.
 CHANNEL_COLOURS = {"rt": (30, 30, 30), "self": (31, 119, 180), "error": (214, 39, 40)}
+JOINT_SERIES_COLOURS = {"state": (31, 119, 180), "action": (255, 127, 14)}
 
 
 class EpisodeLogger:
@@ -92,7 +94,7 @@ class EpisodeLogger:
 
         if self._setup_done:
             return
-        for kind, colour in (("state", (31, 119, 180)), ("action", (255, 127, 14))):
+        for kind, colour in JOINT_SERIES_COLOURS.items():
             for j in self.profile.joint_names:
                 self.rec.log(joint_entity(kind, j), rr.SeriesLines(colors=[colour], names=[f"{j} {kind}"]), static=True)
         channels = ("rt", "self", "error") if with_selftouch else ("rt",)

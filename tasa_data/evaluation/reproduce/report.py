@@ -26,7 +26,7 @@ from tasa_data.evaluation.reproduce.separation import nuisance_path, pca_dir
 from tasa_data.evaluation.reproduce.steps import Step
 from tasa_data.evaluation.reproduce.success import table_dir, totals_path
 from tasa_data.evaluation.reproduce.train import demo_outcomes, motion_run, selftouch_run
-from tasa_data.policies.convergence import STILL_IMPROVING_DROP
+from tasa_data.policies.convergence import STILL_IMPROVING_DROP, trend_verdict
 
 # The paper's totals (method.md section 5): RT only vs RT+Self, k / n.
 PAPER_TOTALS = {"clip": ((42, 60), (57, 60)), "coin": ((61, 90), (83, 90)), "pencil": ((66, 250), (146, 250))}
@@ -140,11 +140,8 @@ def run_section(plan: ReproducePlan, markers: Markers, steps: Sequence[Step], in
 
 
 def _trend_cell(trend: dict | None) -> str:
-    if not trend or trend.get("relative_drop") is None:
-        return "–"
-    drop = trend["relative_drop"]
-    verdict = "still falling" if trend["still_improving"] else "rising" if drop < -STILL_IMPROVING_DROP else "flat"
-    return f"{100 * trend['relative_drop']:+.1f} % ({verdict})"
+    verdict = trend_verdict(trend)
+    return "–" if trend is None or verdict is None else f"{100 * trend['relative_drop']:+.1f} % ({verdict})"
 
 
 def training_section(plan: ReproducePlan) -> list[str]:
@@ -155,7 +152,8 @@ def training_section(plan: ReproducePlan) -> list[str]:
         "## Training runs",
         "",
         "Loss trend: how much lower the mean training loss was over the last tenth of the epochs than over the "
-        "tenth before it; above 2 % the run was cut while still learning (the paper trains 20,000 and 6,000 epochs).",
+        f"tenth before it; above {100 * STILL_IMPROVING_DROP:.0f} % the run was cut while still learning (the paper "
+        "trains 20,000 and 6,000 epochs).",
         "",
         "| run | epochs | optimiser steps | batch | wall (s) | final training loss | loss trend at the end |",
         "|---|---|---|---|---|---|---|",
