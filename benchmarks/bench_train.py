@@ -2,8 +2,9 @@
 
 Side by side in one run, alternating, ratios of medians (the machine is shared and noisy: only ratios count):
 - phase 1: tasa-train selftouch's samples/s vs the plain loop below (standard nn.Module FCN of Table I,
-  torch.optim.Adam, MSE, batch 100, the frames as tensors in memory, no DataLoader); goal >= 3x on CPU;
-  on CPU also tasa-train --compile=true (--compile-steps per call; its one-off build is timed apart, and the
+  torch.optim.Adam, MSE, batch 100, the frames as tensors in memory, no DataLoader); goal >= 3x on CPU; both
+  the eager step (what runs under 50 million samples) and, on CPU, the compiled one (what --compile=auto runs on
+  long runs such as the paper's schedule; --compile-steps per call; its one-off build is timed apart, and the
   kernels go to a cache private to this process unless TORCHINDUCTOR_CACHE_DIR is set);
 - tasa-train start-up: process launch to the first training step (imports, dataset load, build); goal <= 5 s
   on a quiet machine;
@@ -197,7 +198,7 @@ def main() -> int:
         )
         ap.add_argument("--episodes", type=int, default=0, help="generated episodes (default 12; quick 6)")
         ap.add_argument("--length", type=int, default=0, help="frames per episode (default 200; quick 100)")
-        ap.add_argument("--epochs", type=int, default=0, help="epochs per timed run (default 10; quick 3)")
+        ap.add_argument("--epochs", type=int, default=0, help="epochs per timed run (default 30; quick 3)")
         ap.add_argument(
             "--compile-steps",
             type=int,
@@ -222,7 +223,7 @@ def main() -> int:
     n_eps = args.episodes or (6 if args.quick else 12)
     length = args.length or (100 if args.quick else 200)
     reps = 2 if args.quick else 3
-    epochs = args.epochs or (3 if args.quick else 10)
+    epochs = args.epochs or (3 if args.quick else 30)
     figures: list[tuple[str, float | int | str, str, str]] = []
     try:
         figures.append(("load average (1 min) at the start", os.getloadavg()[0], "", ""))
@@ -278,19 +279,21 @@ def main() -> int:
         lr_rate = lerobot_train_rate(root, work, 100 if args.quick else 300, 0) if args.lerobot else None
 
     best = statistics.median(tasa)
+    # The paper's schedule (1.6e9 samples) runs compiled on CPU under --compile=auto (its build: minutes, not hours).
+    schedule_rate = statistics.median(comp) if ck and compiled_ok else best
     where = "measured on GPU" if device.startswith("cuda") else "projected from CPU"
     m_only, m_self = statistics.median(m_times["rt_only"]), statistics.median(m_times["rt_self"])
     figures += [
         ("dataset frames", frames, "frames", ""),
         (f"plain eager loop ({device}, median)", statistics.median(plain), "samples/s", ""),
-        (f"tasa-train selftouch ({device}, median)", best, "samples/s", ""),
-        ("tasa-train / plain loop (median of ratios)", statistics.median(ratios), "x", "goal >= 3x on CPU"),
+        (f"tasa-train selftouch, eager step ({device}, median)", best, "samples/s", "runs under 50M samples"),
+        ("tasa-train eager / plain loop (median of ratios)", statistics.median(ratios), "x", ""),
     ]  # fmt: skip
     if ck:
         figures += [
-            (f"tasa-train --compile=true --steps_per_call={ck} ({device}, median)", statistics.median(comp),
-             "samples/s", "compiled" if compiled_ok else "compile FAILED: eager fallback"),
-            ("tasa-train --compile / plain loop (median of ratios)", statistics.median(comp_ratios), "x",
+            (f"tasa-train selftouch, compiled, {ck} steps per call ({device}, median)", statistics.median(comp),
+             "samples/s", "--compile=auto on long runs" if compiled_ok else "compile FAILED: eager fallback"),
+            ("tasa-train compiled / plain loop (median of ratios)", statistics.median(comp_ratios), "x",
              "goal >= 3x on CPU"),
             ("  its compile time (first call, one process)", compile_s or 0.0, "s", "not in samples/s"),
         ]  # fmt: skip
@@ -304,7 +307,8 @@ def main() -> int:
         ("tasa-train run of 1 epoch: launch to exit", statistics.median(s["total_s"] for s in starts), "s",
          "lerobot loads at the first checkpoint"),
         ("  of which dataset load", statistics.median(s["load_s"] for s in starts), "s", ""),
-        (f"phase 1 paper schedule ({where}, {device})", PHASE1_SAMPLES / best / 3600, "h", "goal < 1 h on a GPU"),
+        (f"phase 1 paper schedule ({where}, {device}{', compiled' if schedule_rate != best else ''})",
+         PHASE1_SAMPLES / schedule_rate / 3600, "h", "goal < 1 h on a GPU"),
         (f"phase 2 epoch rt_only ({m_batch} x {m_ticks} ticks)", m_only, "s", ""),
         (f"phase 2 epoch rt_self ({m_batch} x {m_ticks} ticks)", m_self, "s", ""),
         ("rt_self / rt_only per epoch", m_self / m_only, "x", "goal <= 2x"),

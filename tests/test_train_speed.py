@@ -140,3 +140,31 @@ def test_compile_without_a_cpp_compiler_is_a_training_error(monkeypatch, tmp_pat
     )  # fmt: skip
     with pytest.raises(training.TrainingError, match="C\\+\\+ compiler"):
         training.train_selftouch(opts, training.SelftouchSettings(profile=get_profile("default")))
+
+
+def test_compile_auto_compiles_only_long_cpu_runs_that_can_build(monkeypatch, caplog):
+    from tasa_data.policies import fused_fcn
+
+    cpu, big = torch.device("cpu"), fused_fcn.AUTO_COMPILE_MIN_SAMPLES
+    assert training.use_compile(True, cpu, 10) and not training.use_compile(False, cpu, 10 * big)  # forced
+    assert not training.use_compile(None, cpu, big - 1)  # demo-sized runs stay eager: no 90 s build
+    assert not training.use_compile(None, torch.device("cuda"), 10 * big)  # the GPU replays CUDA graphs instead
+    monkeypatch.setattr(fused_fcn.shutil, "which", lambda name: "/usr/bin/g++")
+    with caplog.at_level("INFO", logger="tasa_data.policies.training"):
+        assert training.use_compile(None, cpu, 1_600_000_000)  # the paper's schedule
+    assert "1600 million samples" in caplog.text and "--compile=false" in caplog.text
+    monkeypatch.setattr(fused_fcn.shutil, "which", lambda name: None)
+    caplog.clear()
+    with caplog.at_level("INFO", logger="tasa_data.policies.training"):
+        assert not training.use_compile(None, cpu, 1_600_000_000)  # no compiler: eager, said, not an error
+    assert "no C++ compiler" in caplog.text
+
+
+def test_compile_flag_takes_auto_true_or_false(tmp_path):
+    from tasa_data.cli import CliError
+    from tasa_data.policies.train_cli import _compile_choice
+
+    assert _compile_choice("auto") is None and _compile_choice("true") is True and _compile_choice("False") is False
+    assert _compile_choice(True) is True  # a config file's boolean
+    with pytest.raises(CliError, match="auto, true or false"):
+        _compile_choice("yes please")

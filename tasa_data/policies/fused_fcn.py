@@ -65,6 +65,18 @@ class TableIFCN(nn.Module):
         return self.net(x)
 
 
+# `--compile=auto` compiles phase 1 on CPU from this many samples left to train. The build takes about 90 s on a
+# quiet 2-core CPU and the compiled step saves about 8 us per sample (85k against 50k samples/s, bench_train):
+# 50 million samples save about 400 s, four times the build. The paper's schedule (1.6e9) saves hours; the demo and
+# the reproduce sizes (at most 7.2 million) stay eager.
+AUTO_COMPILE_MIN_SAMPLES = 50_000_000
+
+
+def has_cpp_compiler() -> bool:
+    """Whether inductor's CPU backend can build here (CXX, g++ or c++ on PATH)."""
+    return any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "c++") if c)
+
+
 class FusedFCNTrainer:
     """Flat-buffer Adam training of a `SelftouchFCN` on pre-normalised tensors (X inputs, Y targets in [0, 1])."""
 
@@ -208,7 +220,7 @@ class FusedFCNTrainer:
         On CPU the graph's wrapper is C++ too (inductor's cpp_wrapper): the steps' many small kernel calls then skip
         Python (measured 3.2x the plain loop against 2.8x with the Python wrapper, and a shorter build).
         """
-        if self.device.type == "cpu" and not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "c++")):
+        if self.device.type == "cpu" and not has_cpp_compiler():
             raise RuntimeError("--compile=true on CPU needs a C++ compiler (g++ or c++ on PATH, or CXX): none found")
         private_inductor_cache()
         self._fused_adam = False

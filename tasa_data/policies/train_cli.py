@@ -36,10 +36,12 @@ class CommonArgs:
     output_dir: str = ""
     # cpu, cuda, cuda:N or auto (a GPU when one is visible).
     device: str = "auto"
-    # torch.compile the training step (inductor, C++ wrapper on CPU; the first call compiles: about 80 s for the
-    # default 25 steps per call on a 2-core CPU, 30 s for 8; kernels cached per process unless
-    # TORCHINDUCTOR_CACHE_DIR is set; falls back to the eager step if the build fails). Phase 1 on CPU, long runs.
-    compile: bool = False
+    # torch.compile phase 1's training step (inductor, C++ wrapper on CPU): "auto" compiles on CPU when the run
+    # has at least 50 million samples to train and a C++ compiler is found (the paper's schedule does; the demo's
+    # runs do not); "true" or "false" force it. The first call builds: about 90 s for the default 25 steps per call
+    # on a quiet 2-core CPU; then about 3.6x a plain PyTorch loop against 2.1x eager (docs/training.md). Kernels are
+    # cached per process unless TORCHINDUCTOR_CACHE_DIR is set; a failed build falls back to the eager step.
+    compile: str = "auto"
     # On CUDA: capture each phase's whole training step as one CUDA graph and replay it (false: eager steps).
     cuda_graph: bool = True
     seed: int = 0
@@ -132,7 +134,7 @@ def _run_options(cfg: CommonArgs, epochs: int, batch_size: int, lr: float, steps
         lr=lr,
         seed=cfg.seed,
         device=cfg.device,
-        compile=cfg.compile,
+        compile=_compile_choice(cfg.compile),
         cuda_graph=cfg.cuda_graph,
         eval_every=cfg.eval_every,
         save_every=cfg.save_every,
@@ -144,6 +146,14 @@ def _run_options(cfg: CommonArgs, epochs: int, batch_size: int, lr: float, steps
         val_split=_split(cfg.dataset.val_split),
         exclude_outcomes=("failure",) if cfg.dataset.skip_failed else (),
     )
+
+
+def _compile_choice(value: str | bool) -> bool | None:
+    """--compile: "auto" (None: RunOptions decides by the run's length), "true" or "false"."""
+    choice = {"auto": None, "true": True, "false": False}.get(str(value).strip().lower(), "bad")
+    if choice == "bad":
+        raise CliError(f"--compile={value}: use auto, true or false")
+    return choice  # type: ignore[return-value]
 
 
 def _profile(cfg: CommonArgs):

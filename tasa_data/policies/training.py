@@ -112,7 +112,8 @@ class RunOptions:
     lr: float
     seed: int = 0
     device: str = "auto"
-    compile: bool = False
+    # torch.compile phase 1's step: True, False, or None ("auto": on CPU for long runs, `use_compile`).
+    compile: bool | None = None
     eval_every: int = 0  # epochs; 0 = only at the end
     save_every: int = 0  # epochs; 0 = only at the end
     resume: bool = False
@@ -126,6 +127,26 @@ class RunOptions:
     val_split: str | None = "test"
     exclude_outcomes: tuple[str, ...] = ()  # sidecar outcomes left out of training and validation
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def use_compile(choice: bool | None, device: torch.device, samples_left: int) -> bool:
+    """Whether to compile phase 1's step: `choice` when given; "auto" (None) on CPU from AUTO_COMPILE_MIN_SAMPLES
+    samples left to train, where a C++ compiler is found (the build then pays for itself several times over)."""
+    from tasa_data.policies.fused_fcn import AUTO_COMPILE_MIN_SAMPLES, has_cpp_compiler
+
+    if choice is not None:
+        return choice
+    if device.type != "cpu" or samples_left < AUTO_COMPILE_MIN_SAMPLES:
+        return False
+    if not has_cpp_compiler():
+        log.info("--compile=auto: no C++ compiler (g++, c++ or CXX) found: training eagerly, about 1.7x slower")
+        return False
+    log.info(
+        "--compile=auto: %.0f million samples to train, compiling the step first (about 1.5 min on 2 cores; "
+        "--compile=false skips it)",
+        samples_left / 1e6,
+    )
+    return True
 
 
 def resolve_device(name: str) -> torch.device:
@@ -386,7 +407,8 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
     graphed = opts.cuda_graph and trainer.use_cuda_graph(K, B)
     if graphed:
         log.info("phase 1 step: %d fused steps of batch %d captured as one CUDA graph", K, B)
-    elif opts.compile:
+    compiling = not graphed and use_compile(opts.compile, device, (opts.epochs - epoch0) * steps_per_epoch * B)
+    if compiling:
         try:
             trainer.compile()
         except RuntimeError as e:  # no C++ compiler: say so before training, not with an inductor traceback
@@ -449,7 +471,7 @@ def train_selftouch(opts: RunOptions, config: Any) -> dict[str, Any]:
                     # This process's CPU seconds so far (imports, load, build, first call): what launch to first
                     # step takes on a quiet machine, whatever the load now.
                     first_step_cpu_s = time.process_time()
-                if (graphed or opts.compile) and compile_s is None:
+                if (graphed or compiling) and compile_s is None:
                     # The first compiled call compiles; keep it out of the throughput figure.
                     compile_s = time.perf_counter() - t0
                     t_start += compile_s
