@@ -51,11 +51,13 @@ def _check_caps(sim, hand, targets, kp, kd, caps):
     c0 = hand.health()["cycles"]
     hand.set_targets(np.asarray(targets))
     deadline = time.monotonic() + 10.0
-    while hand.health()["cycles"] < c0 + 4 and time.monotonic() < deadline:
+    # Four PD cycles after the new targets, and their frames through the simulated hand's receive thread (on a
+    # busy machine that thread can run well after the driver counted its cycle).
+    while time.monotonic() < deadline and (hand.health()["cycles"] < c0 + 4 or len(sim.received_pwm()) < 4):
         time.sleep(0.003)
     assert hand.error() is None
     frames = sim.received_pwm()
-    assert frames, "no SET_TORQUE frames received"
+    assert frames, "no SET_TORQUE frames received in 10 s"
     for _, finger, values in frames:
         for j, v in enumerate(values):
             joint = finger * JOINTS_PER_FINGER + j
