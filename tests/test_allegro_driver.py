@@ -183,10 +183,13 @@ def test_stale_targets_hold_the_target_in_force(sim, channel):
         wait_for(lambda: np.max(np.abs(hand.target()[0] - held)) > 0.005, what="moving again")
 
 
-def test_watchdog_turns_torque_off_when_the_hand_stops_streaming(sim, channel):
-    with AllegroHand(make_config(channel, watchdog_s=0.1)) as hand:
+def test_watchdog_turns_torque_off_when_the_hand_stops_streaming(sim, channel, host_floor):
+    # make_config's 0.5 s watchdog: with 0.1 s a busy host tripped it before the stream was stopped (two busy loops).
+    with AllegroHand(make_config(channel)) as hand:
         hand.set_targets(DEFAULT_PROFILE.home_pose_all + 0.05)
-        wait_for(lambda: hand.health()["cycles"] > 5, what="cycles")
+        with host_floor.excusing("the PD loop running before the stream stops", lambda: str(hand.error() or "")):
+            wait_for(lambda: hand.health()["cycles"] > 5 or hand.error() is not None, what="cycles")
+            assert hand.error() is None, f"tripped before the stream was stopped: {hand.error()}"
         sim.stop_streaming()
         wait_for(lambda: hand.error() is not None, what="watchdog trip")
         err = hand.error()
@@ -307,8 +310,9 @@ def test_errors_with_an_injected_bus_name_that_bus_not_the_config_default(channe
 def test_watchdog_error_with_an_injected_bus_names_that_bus(sim, channel):
     bus = can.Bus(interface="virtual", channel=channel)
     try:
-        with AllegroHand(AllegroConfig(watchdog_s=0.1, connect_timeout_s=5.0), bus=bus) as hand:
-            wait_for(lambda: hand.health()["cycles"] > 5, what="cycles")
+        with AllegroHand(AllegroConfig(watchdog_s=0.5, connect_timeout_s=5.0), bus=bus) as hand:
+            wait_for(lambda: hand.health()["cycles"] > 5 or hand.error() is not None, what="cycles")
+            assert hand.error() is None, f"tripped before the stream was stopped: {hand.error()}"
             sim.stop_streaming()
             wait_for(lambda: hand.error() is not None, what="watchdog trip")
             message = str(hand.error())

@@ -345,7 +345,7 @@ def test_unsupported_hardware_is_refused_across_the_process_boundary(link):
 def test_watchdog_trip_in_the_pd_process_reaches_error(link):
     shm_before = shm_blocks(os.getpid())
     with start_sim(link) as sim:
-        hand = AllegroHandProcess(proc_config(link, watchdog_s=0.2))
+        hand = AllegroHandProcess(proc_config(link, watchdog_s=0.5))  # shorter ones tripped early on a busy host
         hand.connect()
         try:
             hand.set_targets(DEFAULT_PROFILE.home_pose_all + 0.05)
