@@ -66,9 +66,9 @@ class TableIFCN(nn.Module):
 
 
 # `--compile=auto` compiles phase 1 on CPU from this many samples left to train. The build takes about 90 s on a
-# quiet 2-core CPU and the compiled step saves about 8 us per sample (85k against 50k samples/s, bench_train):
-# 50 million samples save about 400 s, four times the build. The paper's schedule (1.6e9) saves hours; the demo and
-# the reproduce sizes (at most 7.2 million) stay eager.
+# quiet 2-core CPU and the compiled step saves 5-8 us per sample (bench_train, quiet: 139k against 83k and 85k
+# against 51k samples/s): 50 million samples save 250-400 s, three to four times the build. The paper's schedule
+# (1.6e9) saves hours; the demo and the reproduce sizes (at most 7.2 million) stay eager.
 AUTO_COMPILE_MIN_SAMPLES = 50_000_000
 
 
