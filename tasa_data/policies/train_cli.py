@@ -148,12 +148,15 @@ def _run_options(cfg: CommonArgs, epochs: int, batch_size: int, lr: float, steps
     )
 
 
+_COMPILE_CHOICES: dict[str, bool | None] = {"auto": None, "true": True, "false": False}
+
+
 def _compile_choice(value: str | bool) -> bool | None:
     """--compile: "auto" (None: RunOptions decides by the run's length), "true" or "false"."""
-    choice = {"auto": None, "true": True, "false": False}.get(str(value).strip().lower(), "bad")
-    if choice == "bad":
+    key = str(value).strip().lower()
+    if key not in _COMPILE_CHOICES:
         raise CliError(f"--compile={value}: use auto, true or false")
-    return choice  # type: ignore[return-value]
+    return _COMPILE_CHOICES[key]
 
 
 def _profile(cfg: CommonArgs):
