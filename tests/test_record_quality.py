@@ -36,6 +36,21 @@ def test_the_verdict_names_each_stream_over_a_bound_with_its_figures():
     assert [p.split()[0] for p in tight["problems"]] == ["tactile"]
 
 
+def test_every_stream_over_at_once_with_late_ticks_is_said_to_be_the_host():
+    stalled = {
+        "ticks": 50,
+        "late_ticks": 2,
+        "stale": {"follower": 3, "tactile": 2, "leader": 2},
+        "age_ms": {"follower": {"p99": 101.0}, "tactile": {"p99": 109.0}, "leader": {"p99": 102.0}},
+    }
+    q = judge_quality(stalled, PERIODS, QualityBounds())
+    assert q["degraded"] and q["host_stall"]
+    assert "the host held back the recorder's real-time processes" in describe(q) and "not a device" in describe(q)
+    # One stream over its bound is that stream's problem, late ticks or not; no late tick: not the host either.
+    assert not judge_quality({**SUMMARY, "late_ticks": 3}, PERIODS, QualityBounds())["host_stall"]
+    assert not judge_quality({**stalled, "late_ticks": 0}, PERIODS, QualityBounds())["host_stall"]
+
+
 def test_stream_periods_come_from_the_rig_config():
     cfg = RigConfig()
     cfg.leader.config.read_hz = 250.0

@@ -43,7 +43,15 @@ import numpy.typing as npt
 from tasa_data.drivers.board import SampleBoard, SlotSpec
 from tasa_data.drivers.errors import DriverError
 
-__all__ = ["READER_PRIORITY", "STATUS_SLOT", "ReaderHost", "ReaderProcess", "RemoteFake", "resolve_factory"]
+__all__ = [
+    "READER_PRIORITY",
+    "SIM_DEVICE_PRIORITY",
+    "STATUS_SLOT",
+    "ReaderHost",
+    "ReaderProcess",
+    "RemoteFake",
+    "resolve_factory",
+]
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +64,17 @@ STATUS_SLOT = SlotSpec("status", (2,), "int64")
 # SCHED_FIFO priority of a reader process where permitted: below the Allegro PD loop (50) and the recorder's tick (40),
 # above everything at normal priority (a busy host then delays a sample by its own scheduling floor only).
 READER_PRIORITY = 30
+# SCHED_FIFO priority of the processes that stand in for hardware (the sim world, the fake rig's simulated hand):
+# below the readers. A real device's own processor never takes a CPU from the host's readers; here the stand-in
+# yields to them, and as the readers are light it loses only their short bursts. At the readers' priority, a reader
+# due a frame waited out the stand-in's whole burst (FIFO peers do not preempt): XELA jitter at the tick of up to
+# 1.4 ms, the leader's 0.4 ms, against 0.3 and 0.1 ms below it (fake rig with the GIL hog, two runs each).
+# Not normal scheduling: at nice -10 the sim world was starved beside two busy loops (follower samples 100 ms old).
+SIM_DEVICE_PRIORITY = 25
+# The GIL hand-over interval in a reader process (Python's default is 5 ms). A child with several timed threads
+# (the sim world's step, its hand stream and its XELA server; a fake server beside its client) then hands a thread
+# that is due the GIL within about 1 ms of its deadline instead of up to 5 ms after it.
+READER_SWITCH_INTERVAL_S = 0.001
 
 
 def resolve_factory(path: str) -> Callable[..., Any]:
@@ -197,6 +216,7 @@ def _child_main(conn: Connection) -> None:
     host_path, args, board_desc, parent_pid, log_level, name, priority = conn.recv()
     logging.basicConfig(level=log_level, format=f"%(asctime)s %(levelname)s [{name}] %(message)s")
     _realtime(priority, name)  # before the host starts its threads: they inherit it
+    sys.setswitchinterval(READER_SWITCH_INTERVAL_S)
     # Ctrl-C reaches the whole foreground process group: the caller decides when the reader stops.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stop = threading.Event()

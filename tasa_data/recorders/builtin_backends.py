@@ -113,12 +113,14 @@ def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
     ctx.cleanup.append(lambda: os.rmdir(link_dir) if os.path.isdir(link_dir) else None)
     if _readers_apart(ctx):
         from tasa_data.drivers.allegro.protocol import AllegroError
-        from tasa_data.drivers.reader_process import ReaderProcess, RemoteFake
+        from tasa_data.drivers.reader_process import SIM_DEVICE_PRIORITY, ReaderProcess, RemoteFake
 
-        # The simulated hand in a process of its own (the fake rig then shares no GIL with the recorder at all).
+        # The simulated hand in a process of its own (the fake rig then shares no GIL with the recorder at all),
+        # below the readers' priority as hardware stand-ins are.
         host = ReaderProcess(
-            "fake-allegro", f"{_FAKES}:SimulatedHandHost", [], f"simulated Allegro hand on {hand_socket}", AllegroError
-        )
+            "fake-allegro", f"{_FAKES}:SimulatedHandHost", [], f"simulated Allegro hand on {hand_socket}",
+            AllegroError, SIM_DEVICE_PRIORITY,
+        )  # fmt: skip
         kwargs = {"channel": channel, "handedness": ctx.profile.handedness, "profile": ctx.profile}
         host.start((hand_socket, kwargs))
         ctx.cleanup.append(host.stop)

@@ -121,12 +121,26 @@ def judge_quality(summary: Mapping[str, Any], periods_ms: Mapping[str, float], b
     return {
         "degraded": bool(problems),
         "problems": problems,
+        "host_stall": _host_stall(summary, streams, problems),
         "max_stale_pct": bounds.max_stale_pct,
         "max_age_periods": bounds.max_age_periods,
         "streams": streams,
     }
 
 
+def _host_stall(summary: Mapping[str, Any], streams: Mapping[str, Any], problems: list[str]) -> bool:
+    """Every stream over a bound at once, with late ticks: the host held back all the real-time processes together
+    (the tick, the PD loop and every reader run apart), which no single device does."""
+    timed = [name for name, s in streams.items() if s["period_ms"] is not None]
+    return bool(timed) and int(summary.get("late_ticks", 0)) > 0 and len(problems) >= len(timed)
+
+
 def describe(quality: Mapping[str, Any]) -> str:
-    """One line for the person: which streams were over which bound."""
-    return "degraded samples: " + "; ".join(quality.get("problems") or ["none"])
+    """One line for the person: which streams were over which bound (and when all were, that the host stalled)."""
+    line = "degraded samples: " + "; ".join(quality.get("problems") or ["none"])
+    if quality.get("host_stall"):
+        line += (
+            ". Every stream at once, with late ticks: the host held back the recorder's real-time processes "
+            "(a saturated CPU; see docs/recording.md, 'When the host stalls'), not a device"
+        )
+    return line

@@ -4,9 +4,10 @@
 well below its 333 Hz and its fake XELA server fell behind its 100 Hz (issue 17, item 2). `SimRigProcess` runs the
 same `SimRig` (the MuJoCo world, the `SimulatedAllegro`, the `FakeXelaServer` and the operator or expert at the
 leader) in `python -m tasa_data.drivers.reader_process`, the reader processes' runner: a fresh interpreter under
-SCHED_FIFO priority 30 where permitted (`READER_PRIORITY`), a socketpair for requests, and exit when its parent
-dies. The world couples the three devices, so they stay together in one process, and the recorder reaches them
-over the same wire endpoints a real rig has:
+SCHED_FIFO priority 25 where permitted (`SIM_DEVICE_PRIORITY`, below the readers), a socketpair for requests,
+and exit when its parent dies. The world couples the three
+devices, so they stay together in one process, and the recorder reaches them over the same wire endpoints a real
+rig has:
 
 - the simulated hand listens on its CAN link's socket path (`allegro_config()`), where the driver's PD process
   connects, as to a CAN adapter;
@@ -29,7 +30,7 @@ from typing import Any
 
 from tasa_data.drivers.board import SampleBoard, SlotSpec
 from tasa_data.drivers.errors import DriverError
-from tasa_data.drivers.reader_process import READER_PRIORITY, ReaderHost, ReaderProcess
+from tasa_data.drivers.reader_process import SIM_DEVICE_PRIORITY, ReaderHost, ReaderProcess
 from tasa_data.hand import DEFAULT_PROFILE, HandProfile
 
 __all__ = ["SIM_PROCESS_NAME", "SimHost", "SimRigProcess", "SimulatorError"]
@@ -180,7 +181,7 @@ class SimRigProcess:
         preset: str = "default",
         seed: int = 0,
         profile: HandProfile = DEFAULT_PROFILE,
-        realtime_priority: int = READER_PRIORITY,
+        realtime_priority: int = SIM_DEVICE_PRIORITY,
     ) -> None:
         from tasa_data.datasets.tasks import get_task
 
