@@ -1,5 +1,6 @@
 """The simulated rig behind the three fakes: the real drivers see a moving leader, a MuJoCo hand in contact, taxels."""
 
+import os
 import time
 
 import numpy as np
@@ -173,6 +174,23 @@ def test_the_sim_process_serves_the_drivers_and_the_ground_truth_across_the_boun
             rig.leader_serial()
     _wait(lambda: _gone(pid), timeout=10.0)  # stop() ends the process
     assert rig.error() is None  # a stop is not a failure
+
+
+def test_the_sim_world_runs_below_the_readers_where_real_time_is_permitted():
+    """The stand-in for hardware yields to the host's readers (FIFO peers would make a reader wait out its bursts)."""
+    from tasa_data.drivers.reader_process import READER_PRIORITY, SIM_DEVICE_PRIORITY
+    from tasa_data.drivers.xela.process import XelaStreamProcess
+    from tasa_data.sim.host import SimRigProcess
+
+    def sched(pid: int) -> tuple[int, int]:
+        return os.sched_getscheduler(pid), os.sched_getparam(pid).sched_priority
+
+    with SimRigProcess(seed=4) as rig, XelaStreamProcess(rig.xela_config(), profile=P) as stream:
+        world, reader = sched(rig.pid), sched(stream.reader_pid)
+    if reader[0] != os.SCHED_FIFO:
+        pytest.skip("SCHED_FIFO is not permitted here, so both run at normal scheduling")
+    assert reader == (os.SCHED_FIFO, READER_PRIORITY)
+    assert world == (os.SCHED_FIFO, SIM_DEVICE_PRIORITY) and SIM_DEVICE_PRIORITY < READER_PRIORITY
 
 
 def test_a_bad_condition_fails_before_a_sim_process_starts():

@@ -14,7 +14,9 @@ that runs the device's ordinary driver, and the caller holds a proxy with the dr
 - the child turns its device off and exits when the caller disconnects, exits or dies (it watches its parent,
   as the PD process does), and a dead child is an error from `error()` that names the device;
 - the child runs under SCHED_FIFO priority 30 where permitted (`READER_PRIORITY`: below the PD loop's 50 and the
-  tick's 40), so a busy host delays a read by no more than its own scheduling floor.
+  tick's 40), so a busy host delays a read by no more than its own scheduling floor; a child that stands in for
+  hardware (the sim world, the fake rig's hand) runs at 25 (`SIM_DEVICE_PRIORITY`), below the readers; and each
+  child hands the GIL over within 1 ms (`READER_SWITCH_INTERVAL_S`), not Python's 5 ms.
 
 A device module supplies the child's side as a host class (`start()`, `stop()`, `publish_into()`, its requests)
 and names it by "module:Class"; the host is imported in the child only.
