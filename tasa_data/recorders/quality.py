@@ -94,6 +94,7 @@ def judge_quality(summary: Mapping[str, Any], periods_ms: Mapping[str, float], b
     ages = summary.get("age_ms") or {}
     streams: dict[str, dict[str, Any]] = {}
     problems: list[str] = []
+    over_names: set[str] = set()
     for name in sorted(set(stale) | set(ages)):
         override = bounds.periods_ms.get(name)
         period = override if override is not None else periods_ms.get(name)
@@ -118,21 +119,22 @@ def judge_quality(summary: Mapping[str, Any], periods_ms: Mapping[str, float], b
             )
         if over:
             problems.append(f"{name} " + ", ".join(over))
+            over_names.add(name)
     return {
         "degraded": bool(problems),
         "problems": problems,
-        "host_stall": _host_stall(summary, streams, problems),
+        "host_stall": _host_stall(summary, streams, over_names),
         "max_stale_pct": bounds.max_stale_pct,
         "max_age_periods": bounds.max_age_periods,
         "streams": streams,
     }
 
 
-def _host_stall(summary: Mapping[str, Any], streams: Mapping[str, Any], problems: list[str]) -> bool:
-    """Every stream over a bound at once, with late ticks: the host held back all the real-time processes together
+def _host_stall(summary: Mapping[str, Any], streams: Mapping[str, Any], over: set[str]) -> bool:
+    """Every timed stream over a bound, with late ticks: the host held back all the real-time processes together
     (the tick, the PD loop and every reader run apart), which no single device does."""
-    timed = [name for name, s in streams.items() if s["period_ms"] is not None]
-    return bool(timed) and int(summary.get("late_ticks", 0)) > 0 and len(problems) >= len(timed)
+    timed = {name for name, s in streams.items() if s["period_ms"] is not None}
+    return bool(timed) and int(summary.get("late_ticks", 0)) > 0 and timed <= over
 
 
 def describe(quality: Mapping[str, Any]) -> str:

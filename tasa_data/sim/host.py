@@ -5,9 +5,8 @@ well below its 333 Hz and its fake XELA server fell behind its 100 Hz (issue 17,
 same `SimRig` (the MuJoCo world, the `SimulatedAllegro`, the `FakeXelaServer` and the operator or expert at the
 leader) in `python -m tasa_data.drivers.reader_process`, the reader processes' runner: a fresh interpreter under
 SCHED_FIFO priority 25 where permitted (`SIM_DEVICE_PRIORITY`, below the readers), a socketpair for requests,
-and exit when its parent dies. The world couples the three
-devices, so they stay together in one process, and the recorder reaches them over the same wire endpoints a real
-rig has:
+and exit when its parent dies. The world couples the three devices, so they stay together in one process, and the
+recorder reaches them over the same wire endpoints a real rig has:
 
 - the simulated hand listens on its CAN link's socket path (`allegro_config()`), where the driver's PD process
   connects, as to a CAN adapter;
