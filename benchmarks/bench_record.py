@@ -192,18 +192,27 @@ def _record_pass(
         "rel": rel,
         "hog_ms": list(hog.held_ms) if isinstance(hog, GilHog) else [],
         "hand_hz": None if hand0 is None or hand1 is None else (hand1[0] - hand0[0]) / max(hand1[1] - hand0[1], 1e-9),
+        "sim_cpu_pct": _sim_cpu_pct(hand0, hand1),
     }
 
 
-def _hand_sets(rig) -> tuple[int, float] | None:
-    """(position sets the simulated hand has sent, monotonic s) on the sim rig, wherever its world runs; else None."""
+def _sim_cpu_pct(a: tuple | None, b: tuple | None) -> float | None:
+    """The sim-world process's CPU over the pass (% of one core): the world and the three fakes' wire work."""
+    if a is None or b is None or a[2] is None or b[2] is None:
+        return None
+    return 100.0 * (b[2] - a[2]) / max(b[1] - a[1], 1e-9)
+
+
+def _hand_sets(rig) -> tuple[int, float, float | None] | None:
+    """(position sets the simulated hand has sent, monotonic s, the sim-world process's CPU s or None where the world
+    runs in this process) on the sim rig; else None."""
     sim = rig.sim
     if sim is None:
         return None
-    st = sim.stats()  # the sim-world process's stats carry the hand's stream figures
+    st = sim.stats()  # the sim-world process's stats carry the hand's stream figures and its CPU
     if "pose_sets_sent" not in st:
         st = sim.allegro.stream_stats()  # the world's threads in this process
-    return int(st["pose_sets_sent"]), time.monotonic()
+    return int(st["pose_sets_sent"]), time.monotonic(), st.get("process_cpu_s")
 
 
 def _p99(a: np.ndarray) -> float:
@@ -219,6 +228,12 @@ def _pass_figures(p: dict) -> list[tuple]:
         (f"[{tag}] floor: bare 10 Hz loop late p99", host["p99_ms"], "ms", f"max {host['max_ms']:.1f} ms"),
         (f"[{tag}] floor: missed periods", host["missed_periods"], "", f"of {host['wakeups']} wake-ups"),
         (f"[{tag}] floor: CPU pressure", -1.0 if psi is None else psi, "%", "time a runnable task waited"),
+        (
+            f"[{tag}] floor: steal",
+            -1.0 if host.get("steal_pct") is None else host["steal_pct"],
+            "%",
+            "the hypervisor kept the vCPUs off",
+        ),
         (f"[{tag}] tick SCHED_FIFO priority", p["fifo"], "", "0: normal"),
         (f"[{tag}] recorder CPU", p["cpu_pct"], "% of a core", ""),
     ]
@@ -235,6 +250,9 @@ def _pass_figures(p: dict) -> list[tuple]:
             figures.append((f"[{tag}/{clock}] {stream} age p99", _p99(ages), "ms", goal))
     if p.get("hand_hz") is not None:
         figures.append((f"[{tag}] simulated hand stream", p["hand_hz"], "Hz", "nominal 333 Hz, goal >= 300"))
+    if p.get("sim_cpu_pct") is not None:
+        figures.append((f"[{tag}] sim-world process CPU", p["sim_cpu_pct"], "% of a core",
+                        "the MuJoCo world and the three fakes; 3x headroom on one core: <= 33 %"))  # fmt: skip
     if p["hog_ms"]:
         h = p["hog_ms"]
         figures.append((f"[{tag}] GIL held by the hog, median", float(np.median(h)), "ms", f"{len(h)} times"))
@@ -244,7 +262,8 @@ def _pass_figures(p: dict) -> list[tuple]:
 def _table(passes: list[dict]) -> str:
     """The figures as a Markdown table (for docs/recording.md)."""
     streams = sorted({s for p in passes for d in p["ages"].values() for s in d})
-    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure", "load"]
+    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure", "steal"]
+    head += ["load"]
     head += [f"{s} age p99 (period)" for s in streams]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in passes:
@@ -254,7 +273,8 @@ def _table(passes: list[dict]) -> str:
             if not a.size:
                 continue
             row = [p["tag"], clock, str(a.size), f"{_p99(a):.2f} ms", f"{host['p99_ms']:.2f} ms"]
-            row += [str(p["missed"][clock]), str(host["missed_periods"]), psi]
+            steal = "n/a" if host.get("steal_pct") is None else f"{host['steal_pct']:.1f} %"
+            row += [str(p["missed"][clock]), str(host["missed_periods"]), psi, steal]
             row.append("{:.1f}-{:.1f}".format(*p["load"]) if p.get("load") else "-")
             for s in streams:
                 ages = p["ages"][clock].get(s)

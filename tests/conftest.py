@@ -34,17 +34,19 @@ def open_gate():
 class FloorWatch:
     """The host's scheduling floor over one test (tasa_data/recorders/host_floor.py): a bare 3 ms loop at normal
     priority (the simulated devices' and driver threads' view), a bare 1 ms loop at the tick's SCHED_FIFO
-    priority (the real-time loops' view), and the kernel's CPU pressure.
+    priority (the real-time loops' view), the kernel's CPU pressure and the VM's steal time.
 
     The host could not hold real time when, over the test, a runnable task waited for a CPU more than
-    `MAX_PRESSURE_PCT` of the time, the normal-priority loop woke `MAX_NORMAL_P99_MS` late at p99, or the
-    real-time loop `MAX_RT_MAX_MS` late at worst. A test whose timing assertion fails then skips, stating the
-    figures; on a host that held real time the failure stands.
+    `MAX_PRESSURE_PCT` of the time, the normal-priority loop woke `MAX_NORMAL_P99_MS` late at p99, the
+    real-time loop `MAX_RT_MAX_MS` late at worst, or the hypervisor kept the vCPUs off more than `MAX_STEAL_PCT`
+    of the time (then every process in the guest stops at once, whatever its priority). A test whose timing
+    assertion fails then skips, stating the figures; on a host that held real time the failure stands.
     """
 
     MAX_PRESSURE_PCT = 25.0
     MAX_NORMAL_P99_MS = 6.0  # two periods of the simulated hand's 333 Hz
     MAX_RT_MAX_MS = 100.0
+    MAX_STEAL_PCT = 1.0
 
     def __init__(self) -> None:
         from tasa_data.recorders.host_floor import HostFloor
@@ -76,16 +78,19 @@ class FloorWatch:
             why.append(f"a normal-priority 3 ms loop woke {n['p99_ms']:.1f} ms late at p99")
         if r["max_ms"] > self.MAX_RT_MAX_MS:
             why.append(f"a SCHED_FIFO 1 ms loop woke up to {r['max_ms']:.0f} ms late")
+        if n["steal_pct"] is not None and n["steal_pct"] > self.MAX_STEAL_PCT:
+            why.append(f"the hypervisor kept the vCPUs off {n['steal_pct']:.1f} % of the time (steal)")
         return why
 
     def describe(self) -> str:
         self.stop()
         n, r = self.normal.result(), self.rt.result()
         psi = "n/a" if n["cpu_pressure_pct"] is None else f"{n['cpu_pressure_pct']:.0f} %"
+        steal = "n/a" if n["steal_pct"] is None else f"{n['steal_pct']:.1f} %"
         return (
-            f"over {n['wall_s']:.0f} s: CPU pressure {psi}, normal 3 ms loop late p99 {n['p99_ms']:.1f} ms / max "
-            f"{n['max_ms']:.0f} ms, FIFO 1 ms loop late p99 {r['p99_ms']:.2f} ms / max {r['max_ms']:.0f} ms, "
-            f"load {n['loadavg']:.1f} on {os.cpu_count()} CPUs"
+            f"over {n['wall_s']:.0f} s: CPU pressure {psi}, steal {steal}, normal 3 ms loop late p99 "
+            f"{n['p99_ms']:.1f} ms / max {n['max_ms']:.0f} ms, FIFO 1 ms loop late p99 {r['p99_ms']:.2f} ms / max "
+            f"{r['max_ms']:.0f} ms, load {n['loadavg']:.1f} on {os.cpu_count()} CPUs"
         )
 
     def excuse(self, what: str, evidence: str | Iterable[str] = "") -> None:

@@ -107,3 +107,15 @@ def test_serial_and_period():
 def test_wrong_payload_length_raises_frame_error(decode, n):
     with pytest.raises(p.AllegroFrameError, match="expected"):
         decode(bytes(n))
+
+
+@given(st.lists(st.floats(min_value=-4.0, max_value=4.0), min_size=16, max_size=16))
+def test_the_simulated_hands_vectorised_pose_payloads_are_the_protocols(q):
+    # The simulated hand encodes its 16 joints in one pass at 333 Hz; the bytes are those of the per-finger encoder,
+    # saturation (|q| > 2.9 rad) and rounding included.
+    import numpy as np
+
+    from tasa_data.drivers.allegro.fake import _pose_payloads
+
+    expected = [p.encode_finger_pose(q[i : i + JOINTS_PER_FINGER]) for i in range(0, 16, JOINTS_PER_FINGER)]
+    assert _pose_payloads(np.asarray(q)) == expected

@@ -10,7 +10,14 @@ import pytest
 
 from tasa_data.datasets import sidecar
 from tasa_data.datasets.cli import main as dataset_main
-from tasa_data.recorders.quality import QualityBounds, StreamPeriods, describe, judge_quality, rig_periods_ms
+from tasa_data.recorders.quality import (
+    STEAL_NOTABLE_MS,
+    QualityBounds,
+    StreamPeriods,
+    describe,
+    judge_quality,
+    rig_periods_ms,
+)
 from tasa_data.recorders.record_cli import main as record_main
 from tasa_data.recorders.rig_config import RigConfig
 
@@ -49,6 +56,57 @@ def test_every_stream_over_at_once_with_late_ticks_is_said_to_be_the_host():
     # One stream over its bound is that stream's problem, late ticks or not; no late tick: not the host either.
     assert not judge_quality({**SUMMARY, "late_ticks": 3}, PERIODS, QualityBounds())["host_stall"]
     assert not judge_quality({**stalled, "late_ticks": 0}, PERIODS, QualityBounds())["host_stall"]
+
+
+def test_a_host_stall_with_steal_time_is_said_to_be_the_hypervisor():
+    # A VM whose host withheld its vCPUs (steal time over the episode): the message names the hypervisor, with the
+    # figure; a little steal (below STEAL_NOTABLE_MS) keeps the in-guest explanation.
+    stalled = {
+        "ticks": 50,
+        "late_ticks": 1,
+        "stale": {"follower": 1, "tactile": 1, "leader": 1},
+        "age_ms": {"follower": {"p99": 99.0}, "tactile": {"p99": 104.0}, "leader": {"p99": 100.0}},
+    }
+    q = judge_quality({**stalled, "host_steal_ms": 212.0}, PERIODS, QualityBounds())
+    assert q["host_stall"] and q["host_steal_ms"] == 212.0
+    line = describe(q)
+    assert "the hypervisor kept this VM's CPUs off for 212 ms during the episode (steal time)" in line
+    assert "not a device" in line and "saturated CPU" not in line
+    little = describe(judge_quality({**stalled, "host_steal_ms": STEAL_NOTABLE_MS - 1}, PERIODS, QualityBounds()))
+    assert "saturated CPU" in little and "hypervisor" not in little
+    # Steal time beside a degraded stream that is not every stream: said as what the host did meanwhile.
+    one = describe(judge_quality({**SUMMARY, "host_steal_ms": 300.0}, PERIODS, QualityBounds()))
+    assert (
+        "follower 62.0 % of samples stale" in one
+        and "Meanwhile the hypervisor kept this VM's CPUs off for 300 ms" in one
+    )
+    assert (
+        describe(
+            judge_quality(
+                {**SUMMARY, "host_steal_ms": 300.0}, PERIODS, QualityBounds(max_stale_pct=70, max_age_periods=100)
+            )
+        )
+        == "degraded samples: none"
+    )
+
+
+def test_steal_time_is_read_from_proc_stat_where_the_kernel_reports_it(tmp_path, monkeypatch):
+    from tasa_data.recorders import host_floor
+
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 1000 0 0 0 37 0 0\ncpu0 50 0 25 500 0 0 0 20 0 0\n")
+    monkeypatch.setattr(host_floor, "_STAT", str(stat))
+    assert host_floor.steal_ms() == pytest.approx(37 * 1e3 / host_floor.os.sysconf("SC_CLK_TCK"))
+    stat.write_text("cpu  100 0 50 1000\n")  # an old kernel: no steal column
+    assert host_floor.steal_ms() is None
+    monkeypatch.setattr(host_floor, "_STAT", str(tmp_path / "missing"))
+    assert host_floor.steal_ms() is None
+
+
+def host_floor_steal_reported() -> bool:
+    from tasa_data.recorders.host_floor import steal_ms
+
+    return steal_ms() is not None
 
 
 def test_stream_periods_come_from_the_rig_config():
@@ -108,6 +166,8 @@ def test_keep_degraded_saves_it_marked_and_info_shows_the_ages(tmp_path, capsys,
     q = rec.sync["quality"]
     assert q["degraded"] and q["problems"][0].startswith("tactile sample age p99")
     assert q["streams"]["tactile"]["age_bound_ms"] == 0.003 and q["streams"]["tactile"]["age_ms_p99"] > 0.003
+    if host_floor_steal_reported():  # the episode's steal time is kept beside the verdict (Linux with a steal column)
+        assert rec.sync["host_steal_ms"] >= 0.0 and q["host_steal_ms"] == rec.sync["host_steal_ms"]
     assert rec.extra["degraded"].startswith("degraded samples: tactile")
     assert "kept, marked degraded" in capsys.readouterr().err
     assert dataset_main(["info", f"--root={root}"]) == 0

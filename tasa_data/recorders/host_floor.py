@@ -8,6 +8,8 @@ Two probes run over the same section:
 - the kernel's CPU pressure (`/proc/pressure/cpu`, "some"): the share of the section during which a runnable
   task waited for a CPU. Threads at normal priority (the simulated world, the fakes, the driver threads in
   the recorder) fall behind their rates when it is high, whatever the code does.
+- the guest's steal time (`/proc/stat`): how long the hypervisor kept this VM's vCPUs off their host CPUs. While
+  it does, no process in the guest runs, whatever its priority.
 
 Benchmarks print both next to their own figures (benchmarks/bench_record.py); tests that assert timing run the
 same probe and, where a timing assertion fails while the probe shows the host starved, skip with the figures
@@ -24,6 +26,7 @@ import time
 from typing import Any
 
 _PSI = "/proc/pressure/cpu"
+_STAT = "/proc/stat"
 
 
 def cpu_pressure_us() -> int | None:
@@ -36,6 +39,19 @@ def cpu_pressure_us() -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def steal_ms() -> float | None:
+    """CPU time the hypervisor took from this VM's vCPUs since boot, summed over them (ms), or None where the
+    kernel does not say (no /proc/stat, or no steal column)."""
+    try:
+        with open(_STAT, encoding="ascii") as f:
+            fields = f.readline().split()
+        if fields[0] != "cpu" or len(fields) < 9:
+            return None
+        return int(fields[8]) * 1e3 / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 class HostFloor:
@@ -53,6 +69,8 @@ class HostFloor:
         self._psi0: int | None = None
         self._t0 = self._t1 = 0.0
         self._psi1: int | None = None
+        self._steal0: float | None = None
+        self._steal1: float | None = None
         self._result: dict[str, Any] | None = None
 
     def __enter__(self) -> HostFloor:
@@ -62,11 +80,11 @@ class HostFloor:
             [sys.executable, "-c", _FLOOR_CHILD, self._out, str(self.period_s), str(self.realtime_priority)],
             stdin=subprocess.PIPE,
         )
-        self._psi0, self._t0 = cpu_pressure_us(), time.monotonic()
+        self._psi0, self._steal0, self._t0 = cpu_pressure_us(), steal_ms(), time.monotonic()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._psi1, self._t1 = cpu_pressure_us(), time.monotonic()
+        self._psi1, self._steal1, self._t1 = cpu_pressure_us(), steal_ms(), time.monotonic()
         assert self._proc is not None and self._proc.stdin is not None
         self._proc.stdin.close()  # the child stops when its stdin closes
         try:
@@ -77,8 +95,8 @@ class HostFloor:
 
     def result(self) -> dict[str, Any]:
         """Bare-loop lateness p50/p99/max (ms), wake-ups over 2 ms late (%), time in such stalls (%), periods
-        missed (woken a whole period late or more), wake-ups, and the CPU pressure over the section (%, None
-        without PSI)."""
+        missed (woken a whole period late or more), wake-ups, the CPU pressure over the section (%, None
+        without PSI) and the steal time over it (% of the vCPUs' time, None where the kernel does not say)."""
         if self._result is not None:
             return self._result
         import numpy as np
@@ -97,6 +115,9 @@ class HostFloor:
         pressure = None
         if self._psi0 is not None and self._psi1 is not None:
             pressure = min(100.0, 100.0 * (self._psi1 - self._psi0) / 1e6 / wall_s)
+        steal = None
+        if self._steal0 is not None and self._steal1 is not None:
+            steal = 100.0 * (self._steal1 - self._steal0) / 1e3 / wall_s / (os.cpu_count() or 1)
         self._result = {
             "period_ms": self.period_s * 1e3,
             "p50_ms": float(np.percentile(a, 50)) if a.size else 0.0,
@@ -107,6 +128,7 @@ class HostFloor:
             "missed_periods": int((a >= self.period_s * 1e3).sum()),
             "wakeups": int(a.size),
             "cpu_pressure_pct": pressure,
+            "steal_pct": steal,
             "wall_s": wall_s,
             "loadavg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         }
@@ -115,9 +137,10 @@ class HostFloor:
     def describe(self) -> str:
         r = self.result()
         psi = "n/a" if r["cpu_pressure_pct"] is None else f"{r['cpu_pressure_pct']:.0f} %"
+        steal = "n/a" if r["steal_pct"] is None else f"{r['steal_pct']:.1f} %"
         return (
             f"host floor over {r['wall_s']:.1f} s: bare {r['period_ms']:g} ms loop late p99 {r['p99_ms']:.2f} ms, "
-            f"max {r['max_ms']:.1f} ms, {r['missed_periods']} periods missed; CPU pressure {psi}; "
+            f"max {r['max_ms']:.1f} ms, {r['missed_periods']} periods missed; CPU pressure {psi}; steal {steal}; "
             f"load {r['loadavg']:.1f} on {os.cpu_count()} CPUs"
         )
 

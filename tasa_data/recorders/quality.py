@@ -83,11 +83,17 @@ def rig_periods_ms(devices: Any) -> dict[str, float]:
     return out
 
 
+# Steal time over an episode from which the gate names the hypervisor (one stall of 25 ms on both of 2 vCPUs).
+STEAL_NOTABLE_MS = 50.0
+
+
 def judge_quality(summary: Mapping[str, Any], periods_ms: Mapping[str, float], bounds: QualityBounds) -> dict[str, Any]:
     """The gate's verdict on one episode's `SyncStats.summary()`: JSON-safe, with the figures per stream.
 
-    {"degraded": bool, "problems": [one line per stream over a bound], "max_stale_pct", "max_age_periods",
-     "streams": {name: {"stale_pct", "age_ms_p99", "period_ms", "age_bound_ms"}}}
+    {"degraded": bool, "problems": [one line per stream over a bound], "host_stall": bool, "host_steal_ms",
+     "max_stale_pct", "max_age_periods", "streams": {name: {"stale_pct", "age_ms_p99", "period_ms", "age_bound_ms"}}}
+
+    host_steal_ms: the summary's (the session adds the steal time over the episode where the kernel reports it).
     """
     ticks = int(summary.get("ticks", 0))
     stale = summary.get("stale") or {}
@@ -124,6 +130,7 @@ def judge_quality(summary: Mapping[str, Any], periods_ms: Mapping[str, float], b
         "degraded": bool(problems),
         "problems": problems,
         "host_stall": _host_stall(summary, streams, over_names),
+        "host_steal_ms": summary.get("host_steal_ms"),
         "max_stale_pct": bounds.max_stale_pct,
         "max_age_periods": bounds.max_age_periods,
         "streams": streams,
@@ -138,11 +145,19 @@ def _host_stall(summary: Mapping[str, Any], streams: Mapping[str, Any], over: se
 
 
 def describe(quality: Mapping[str, Any]) -> str:
-    """One line for the person: which streams were over which bound (and when all were, that the host stalled)."""
+    """One line for the person: which streams were over which bound, and what the host did meanwhile (every stream
+    over at once with late ticks: the host stalled; steal time over the episode: the hypervisor)."""
     line = "degraded samples: " + "; ".join(quality.get("problems") or ["none"])
+    steal = quality.get("host_steal_ms")
+    stolen = steal is not None and steal >= STEAL_NOTABLE_MS
+    hypervisor = (
+        f"the hypervisor kept this VM's CPUs off for {steal or 0.0:.0f} ms during the episode (steal time), when no "
+        "process in it runs, whatever its priority"
+    )
+    see = "see docs/recording.md, 'When the host stalls'"
     if quality.get("host_stall"):
-        line += (
-            ". Every stream at once, with late ticks: the host held back the recorder's real-time processes "
-            "(a saturated CPU; see docs/recording.md, 'When the host stalls'), not a device"
-        )
+        why = hypervisor if stolen else "the host held back the recorder's real-time processes (a saturated CPU)"
+        return line + f". Every stream at once, with late ticks: {why}; {see}; not a device"
+    if stolen and quality.get("problems"):
+        return line + f". Meanwhile {hypervisor}; {see}"
     return line

@@ -26,6 +26,7 @@ from tasa_data.datasets.tasks import Task
 from tasa_data.datasets.writer import AsyncEpisodeWriter
 from tasa_data.recorders.control import DISCARD, QUIT, STOP, EpisodeControl
 from tasa_data.recorders.episode import EpisodeBuffer
+from tasa_data.recorders.host_floor import steal_ms
 from tasa_data.recorders.quality import QualityBounds, describe, judge_quality, rig_periods_ms
 from tasa_data.recorders.rig import Rig
 from tasa_data.recorders.rig_config import StreamBounds
@@ -237,6 +238,7 @@ class RecordingSession:
                 display.log_frame(buf.last_frame(), {"stale": list(tick.stale), "lateness_ms": tick.lateness_ns / 1e6})
 
         sync = self._sync = self._synchronizer(on_tick)
+        steal0 = steal_ms()
         try:
             sync.start(s.episode_frames)
         except Exception as e:  # the tick process did not start: nothing was recorded yet
@@ -257,6 +259,9 @@ class RecordingSession:
         sync.wait()
         sync.join()
         stats = sync.stats.summary()
+        steal1 = steal_ms()
+        if steal0 is not None and steal1 is not None:  # the hypervisor's share of the episode, for the gate's verdict
+            stats["host_steal_ms"] = round(steal1 - steal0, 1)
         quality = stats["quality"] = judge_quality(stats, rig_periods_ms(getattr(self.rig, "config", None)), s.quality)
         if sync.fault is not None:
             self.teleop.hold(sync.fault)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import copy
 import logging
 import sys
+import time
 from typing import Any
 
 from tasa_data.drivers.board import SampleBoard, SlotSpec
@@ -115,6 +116,7 @@ class SimHost(ReaderHost):
     def op_stats(self) -> dict[str, float]:
         st = dict(self.rig.stats())
         st.update(self.rig.allegro.stream_stats())
+        st["process_cpu_s"] = time.process_time()  # the whole sim-world process: the world and the fakes' wire work
         return st
 
     def _part(self, part: str) -> Any:
@@ -336,5 +338,6 @@ class SimRigProcess:
         return self._proc.request("success")
 
     def stats(self) -> dict[str, float]:
-        """`SimRig.stats()` plus the simulated hand's stream figures (`rate_hz`, `late_sets`, ...)."""
+        """`SimRig.stats()` plus the simulated hand's stream figures (`rate_hz`, `late_sets`, ...) and the sim-world
+        process's CPU s since it started (`process_cpu_s`: the world, the fakes' wire work and the requests)."""
         return self._proc.request("stats")

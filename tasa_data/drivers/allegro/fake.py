@@ -44,6 +44,13 @@ Dynamics = Callable[[npt.NDArray[np.float64], float], tuple[npt.ArrayLike, npt.A
 _SUBSTEP_S = 0.0005
 
 
+def _pose_payloads(q: npt.NDArray[np.float64]) -> list[bytes]:
+    """The FINGER_POSE payloads of the whole hand, finger by finger, in one vectorised pass (the counts as
+    `proto.rad_to_counts`: nearest, half to even, saturated to int16), for the 333 Hz stream."""
+    counts = np.clip(np.rint(q * proto.COUNTS_PER_RAD), proto.INT16_MIN, proto.INT16_MAX).astype("<i2")
+    return [counts[i : i + JOINTS_PER_FINGER].tobytes() for i in range(0, counts.size, JOINTS_PER_FINGER)]
+
+
 @dataclass(frozen=True)
 class ReceivedFrame:
     """A frame the simulated hand received, with the monotonic time it went on the wire (the bus timestamp)."""
@@ -312,13 +319,12 @@ class SimulatedAllegro:
                     qd[(below & (qd < 0)) | (above & (qd > 0))] = 0.0
 
     def _send_poses(self, fingers: range | tuple[int, ...]) -> None:
-        q = self.q
+        payloads = _pose_payloads(self.q)
         for f in fingers:
             if self.drop_rate > 0 and self._rng.random() < self.drop_rate:
                 self.frames_dropped += 1
                 continue
-            data = proto.encode_finger_pose(q[f * JOINTS_PER_FINGER : (f + 1) * JOINTS_PER_FINGER])
-            self._send(proto.frame(proto.FINGER_POSE + f, data, self.device_id))
+            self._send(proto.frame(proto.FINGER_POSE + f, payloads[f], self.device_id))
 
     def _handle(self, msg: can.Message, now: float) -> None:
         msg_id, dev = proto.split_wire_id(msg.arbitration_id)
@@ -358,7 +364,11 @@ class SimulatedAllegro:
         if proto.SET_TORQUE <= msg_id < proto.SET_TORQUE + self._nf:
             if len(data) != proto.FINGER_DLC or not self._servo_on:
                 return
-            self._integrate(now)  # the old PWM acted until now
+            # The old PWM acted until now. An outside world steps whole physics steps under the PWM current when it
+            # steps, so the sliver since the last integration (the driver's four torque frames come back to back)
+            # is below its resolution: the time is integrated at the next call instead, under the new PWM.
+            if self._dyn is None or now - self._t_integrated >= _SUBSTEP_S:
+                self._integrate(now)
             f = msg_id - proto.SET_TORQUE
             values = np.clip(proto.decode_torques(data), -PWM_GLOBAL_MAX, PWM_GLOBAL_MAX)
             with self._lock:
