@@ -92,6 +92,35 @@ def test_frames_round_trip_with_flags_and_sender_timestamp(paths, buses, directi
     assert src.frames_dropped == 0
 
 
+@pytest.mark.parametrize("direction", ["driver->hand", "hand->driver"])
+def test_a_burst_arrives_as_its_frames_in_order_between_single_frames(paths, buses, direction):
+    drv_path, hand_path = paths
+    hand = buses(hand_path)
+    drv = buses(drv_path, peer=hand_path)
+    src, dst = (drv, hand) if direction == "driver->hand" else (hand, drv)
+    if src is hand:
+        assert hand.recv(timeout=1.0) is None
+    src.send(FRAMES[0])
+    src.send_burst(FRAMES[1:5])  # one packet, one wake-up of the receiver
+    src.send(FRAMES[5])
+    got = recv_n(dst, len(FRAMES))
+    assert len(got) == len(FRAMES)
+    for g, s in zip(got, FRAMES, strict=True):
+        assert_same_frame(g, s)
+    assert dst.recv(timeout=0.05) is None and src.frames_dropped == 0
+    with pytest.raises(ValueError, match="a burst is 1 to 16 frames"):
+        src.send_burst([])
+    with pytest.raises(ValueError, match="a burst is 1 to 16 frames"):
+        src.send_burst(FRAMES * 3)
+
+
+def test_a_burst_without_a_peer_is_dropped_and_counted_per_frame(paths, buses):
+    _, hand_path = paths
+    hand = buses(hand_path)
+    hand.send_burst(FRAMES[:4])
+    assert hand.frames_dropped == 4
+
+
 def test_a_frame_without_timestamp_gets_the_send_time(paths, buses):
     drv_path, hand_path = paths
     hand = buses(hand_path)

@@ -4,8 +4,10 @@ python-can's `virtual` interface only connects buses inside one process, so a dr
 its own process (`AllegroConfig.pd_isolation`) cannot reach a `SimulatedAllegro` over it. This bus carries
 classic CAN frames over a Unix SOCK_SEQPACKET socket instead: the hand's end listens on a socket path
 (`channel`, no `peer`), the driver's end connects to it (`channel` = its own name, `peer` = the hand's path).
-One packet is one frame, so frames are never split or merged, and the kernel queues a few hundred of them
-while a process is not running, as a CAN adapter's receive queue does. A driver that restarts simply
+One packet is one frame, or a burst of frames sent at once (`send_burst`: the simulated hand's four position
+frames, the PD loop's four torque frames), so frames are never split, and the receiver wakes once per burst as a
+driver wakes once per USB transfer of a CAN adapter; the kernel queues a few hundred packets while a process is
+not running, as the adapter's receive queue does. A driver that restarts simply
 connects again: the newer connection replaces the old one. Sends never block: a frame that finds the queue
 full (at once by default; `send_wait_s` > 0 waits that long first), or no peer at all, is dropped and
 counted (`frames_dropped`), as on a bus with an overflowing or absent receiver.
@@ -17,12 +19,14 @@ It is registered with python-can as the `tasa_link` interface (an entry point in
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import select
 import socket
 import struct
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import can
@@ -33,8 +37,18 @@ INTERFACE = "tasa_link"
 
 # arbitration id, flags (remote, error, extended), dlc, data, the sender's time.time()
 _FRAME = struct.Struct("<IBB8sd")
+_MAX_BURST = 16  # frames in one packet at most (a burst of the four fingers' frames, with room)
 _REMOTE, _ERROR, _EXTENDED = 1, 2, 4
 _CONNECT_TIMEOUT_S = 5.0
+
+
+def _pack(msg: can.Message) -> bytes:
+    flags = (
+        (_REMOTE if msg.is_remote_frame else 0)
+        | (_ERROR if msg.is_error_frame else 0)
+        | (_EXTENDED if msg.is_extended_id else 0)
+    )
+    return _FRAME.pack(msg.arbitration_id, flags, msg.dlc, bytes(msg.data), msg.timestamp or time.time())
 
 
 def link_pair(directory: str | os.PathLike[str]) -> tuple[str, str]:
@@ -60,6 +74,7 @@ class CanLinkBus(can.BusABC):
         self.frames_dropped = 0
         self._listener: socket.socket | None = None
         self._conn: socket.socket | None = None
+        self._pending: collections.deque[can.Message] = collections.deque()  # frames of a burst not yet returned
         super().__init__(channel=self._own, can_filters=can_filters, **kwargs)
         self.channel_info = f"tasa_link {self._own}" + ("" if self._peer is None else f" -> {self._peer}")
         try:
@@ -116,26 +131,29 @@ class CanLinkBus(can.BusABC):
         if self._listener is None:
             raise can.CanOperationError(f"CAN link {self.channel_info}: the other end closed the link")
 
-    def _send_to_closed(self) -> None:
-        self.frames_dropped += 1
+    def _send_to_closed(self, n_frames: int = 1) -> None:
+        self.frames_dropped += n_frames
         if self._listener is None:
             self._peer_gone()
         # The listening end keeps the connection: the frames the driver sent before it closed (its shut-down
         # sequence) are still queued, and recv reads them before it meets the end of the link.
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        flags = (
-            (_REMOTE if msg.is_remote_frame else 0)
-            | (_ERROR if msg.is_error_frame else 0)
-            | (_EXTENDED if msg.is_extended_id else 0)
-        )
-        ts = msg.timestamp if msg.timestamp else time.time()
-        packet = _FRAME.pack(msg.arbitration_id, flags, msg.dlc, bytes(msg.data), ts)
+        self._send_packet(_pack(msg), 1, timeout)
+
+    def send_burst(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None:
+        """Send frames back to back in one packet: the receiver reads them one by one, in order, with one wake-up.
+        A full queue (or no peer) drops the whole burst, counted per frame."""
+        if not 0 < len(msgs) <= _MAX_BURST:
+            raise ValueError(f"a burst is 1 to {_MAX_BURST} frames, got {len(msgs)}")
+        self._send_packet(b"".join(_pack(m) for m in msgs), len(msgs), timeout)
+
+    def _send_packet(self, packet: bytes, n_frames: int, timeout: float | None) -> None:
         if self._conn is None and self._listener is not None:
             self._accept(0.0)
         conn = self._conn
         if conn is None:
-            self.frames_dropped += 1  # nobody on the bus
+            self.frames_dropped += n_frames  # nobody on the bus
             return
         wait = self.send_wait_s if timeout is None else min(timeout, self.send_wait_s)
         try:
@@ -146,17 +164,19 @@ class CanLinkBus(can.BusABC):
                 if writable:
                     conn.send(packet)
                 else:
-                    self.frames_dropped += 1
+                    self.frames_dropped += n_frames
             except BlockingIOError:
-                self.frames_dropped += 1
+                self.frames_dropped += n_frames
             except (BrokenPipeError, ConnectionResetError):
-                self._send_to_closed()
+                self._send_to_closed(n_frames)
         except (BrokenPipeError, ConnectionResetError):
-            self._send_to_closed()
+            self._send_to_closed(n_frames)
         except OSError as e:
             raise can.CanOperationError(f"CAN link {self.channel_info} send failed: {e}") from None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._pending:  # the rest of a burst
+            return self._pending.popleft(), False
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
@@ -166,7 +186,7 @@ class CanLinkBus(can.BusABC):
                     return None, False
                 continue
             try:
-                raw = conn.recv(_FRAME.size)
+                raw = conn.recv(_FRAME.size * _MAX_BURST)
             except BlockingIOError:
                 # Wait for a frame, or (listening end) for a driver that connects anew: it replaces the old link.
                 watch = [conn] if self._listener is None else [conn, self._listener]
@@ -186,21 +206,27 @@ class CanLinkBus(can.BusABC):
             if not raw:  # the other end closed
                 self._peer_gone()
                 continue
-            if len(raw) != _FRAME.size:
-                raise can.CanOperationError(f"CAN link {self.channel_info} got a {len(raw)}-byte packet, not a frame")
-            aid, flags, dlc, data, ts = _FRAME.unpack(raw)
-            remote = bool(flags & _REMOTE)
-            msg = can.Message(
-                timestamp=ts,
-                arbitration_id=aid,
-                is_extended_id=bool(flags & _EXTENDED),
-                is_remote_frame=remote,
-                is_error_frame=bool(flags & _ERROR),
-                dlc=dlc,
-                data=None if remote else data[: min(dlc, 8)],
-                channel=self._own,
-            )
-            return msg, False
+            if len(raw) % _FRAME.size:
+                raise can.CanOperationError(
+                    f"CAN link {self.channel_info} got a {len(raw)}-byte packet, not a whole number of frames"
+                )
+            msgs = [self._unpack(raw[i : i + _FRAME.size]) for i in range(0, len(raw), _FRAME.size)]
+            self._pending.extend(msgs[1:])
+            return msgs[0], False
+
+    def _unpack(self, raw: bytes) -> can.Message:
+        aid, flags, dlc, data, ts = _FRAME.unpack(raw)
+        remote = bool(flags & _REMOTE)
+        return can.Message(
+            timestamp=ts,
+            arbitration_id=aid,
+            is_extended_id=bool(flags & _EXTENDED),
+            is_remote_frame=remote,
+            is_error_frame=bool(flags & _ERROR),
+            dlc=dlc,
+            data=None if remote else data[: min(dlc, 8)],
+            channel=self._own,
+        )
 
     def _close_sockets(self) -> None:
         for sock in (self._conn, self._listener):

@@ -543,6 +543,7 @@ class AllegroHand:
         bus = self._bus
         assert bus is not None
         recv, send = bus.recv, bus.send
+        send_burst = getattr(bus, "send_burst", None)
         n = self._n
         jpf = JOINTS_PER_FINGER
         nf = n // jpf
@@ -696,9 +697,12 @@ class AllegroHand:
                     pwm[i] = cap if u > cap else neg_caps[i] if u < neg_caps[i] else round(u)
                 for f in range(nf):
                     b = f * jpf
-                    m = out_msgs[f]
-                    pack_into(m.data, 0, *pwm[b : b + jpf])
-                    send(m)
+                    pack_into(out_msgs[f].data, 0, *pwm[b : b + jpf])
+                if send_burst is not None:  # the simulated hand's CAN link: the four frames in one packet
+                    send_burst(out_msgs)
+                else:
+                    for m in out_msgs:
+                        send(m)
                 t_done = mono()
 
                 # ---- bookkeeping, after the torques are out ----

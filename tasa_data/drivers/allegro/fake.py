@@ -320,11 +320,18 @@ class SimulatedAllegro:
 
     def _send_poses(self, fingers: range | tuple[int, ...]) -> None:
         payloads = _pose_payloads(self.q)
+        msgs = []
         for f in fingers:
             if self.drop_rate > 0 and self._rng.random() < self.drop_rate:
                 self.frames_dropped += 1
                 continue
-            self._send(proto.frame(proto.FINGER_POSE + f, payloads[f], self.device_id))
+            msgs.append(proto.frame(proto.FINGER_POSE + f, payloads[f], self.device_id))
+        burst = getattr(self._bus, "send_burst", None)
+        if burst is not None and msgs:  # a CAN link: the set in one packet, one wake-up of the driver
+            burst(msgs)
+            return
+        for msg in msgs:
+            self._send(msg)
 
     def _handle(self, msg: can.Message, now: float) -> None:
         msg_id, dev = proto.split_wire_id(msg.arbitration_id)
