@@ -371,10 +371,9 @@ class SimulatedAllegro:
         if proto.SET_TORQUE <= msg_id < proto.SET_TORQUE + self._nf:
             if len(data) != proto.FINGER_DLC or not self._servo_on:
                 return
-            # The old PWM acted until now. An outside world steps whole physics steps under the PWM current when it
-            # steps, so the sliver since the last integration (the driver's four torque frames come back to back)
-            # is below its resolution: the time is integrated at the next call instead, under the new PWM.
-            if self._dyn is None or now - self._t_integrated >= _SUBSTEP_S:
+            # The old PWM acted until now. An outside world instead steps whole physics steps when the poses go out,
+            # under the PWM current then: a torque set acts from the step it arrived in, as at its resolution.
+            if self._dyn is None:
                 self._integrate(now)
             f = msg_id - proto.SET_TORQUE
             values = np.clip(proto.decode_torques(data), -PWM_GLOBAL_MAX, PWM_GLOBAL_MAX)
