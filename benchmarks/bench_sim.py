@@ -153,6 +153,9 @@ def part_rig(args, figures) -> None:
         with SimRig(task=task, condition=cond, seed=3) as rig:
             leader = DynamixelLeader(rig.leader_config(), serial=rig.leader_serial())
             with leader, AllegroHand(rig.allegro_config()) as hand, XelaStream(rig.xela_config()):
+                # A fresh trial once the hand's PD loop runs, as the recorder starts each episode: the grip built with
+                # the rig went limp while no driver commanded the hand.
+                rig.reset_episode(seed=3)
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < dur:
                     ft = leader.follower_targets()
