@@ -262,8 +262,8 @@ def _pass_figures(p: dict) -> list[tuple]:
 def _table(passes: list[dict]) -> str:
     """The figures as a Markdown table (for docs/recording.md)."""
     streams = sorted({s for p in passes for d in p["ages"].values() for s in d})
-    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure", "steal"]
-    head += ["load"]
+    head = ["pass", "clock", "ticks", "lateness p99", "floor p99", "missed", "floor missed", "CPU pressure",
+            "steal", "load"]  # fmt: skip
     head += [f"{s} age p99 (period)" for s in streams]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for p in passes:

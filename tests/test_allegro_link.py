@@ -64,6 +64,17 @@ FRAMES = [
 ]
 
 
+def connected_ends(paths, buses, direction):
+    """(sending end, receiving end) of a connected link, for "driver->hand" or "hand->driver"."""
+    drv_path, hand_path = paths
+    hand = buses(hand_path)
+    drv = buses(drv_path, peer=hand_path)
+    if direction == "driver->hand":
+        return drv, hand
+    assert hand.recv(timeout=1.0) is None  # the hand's end takes the connection while it waits
+    return hand, drv
+
+
 def assert_same_frame(got, sent):
     assert got.arbitration_id == sent.arbitration_id
     assert got.dlc == sent.dlc
@@ -77,12 +88,7 @@ def assert_same_frame(got, sent):
 
 @pytest.mark.parametrize("direction", ["driver->hand", "hand->driver"])
 def test_frames_round_trip_with_flags_and_sender_timestamp(paths, buses, direction):
-    drv_path, hand_path = paths
-    hand = buses(hand_path)
-    drv = buses(drv_path, peer=hand_path)
-    src, dst = (drv, hand) if direction == "driver->hand" else (hand, drv)
-    if src is hand:
-        assert hand.recv(timeout=1.0) is None  # the hand's end takes the connection while it waits
+    src, dst = connected_ends(paths, buses, direction)
     for msg in FRAMES:
         src.send(msg)
     got = recv_n(dst, len(FRAMES))
@@ -94,12 +100,7 @@ def test_frames_round_trip_with_flags_and_sender_timestamp(paths, buses, directi
 
 @pytest.mark.parametrize("direction", ["driver->hand", "hand->driver"])
 def test_a_burst_arrives_as_its_frames_in_order_between_single_frames(paths, buses, direction):
-    drv_path, hand_path = paths
-    hand = buses(hand_path)
-    drv = buses(drv_path, peer=hand_path)
-    src, dst = (drv, hand) if direction == "driver->hand" else (hand, drv)
-    if src is hand:
-        assert hand.recv(timeout=1.0) is None
+    src, dst = connected_ends(paths, buses, direction)
     src.send(FRAMES[0])
     src.send_burst(FRAMES[1:5])  # one packet, one wake-up of the receiver
     src.send(FRAMES[5])

@@ -43,13 +43,17 @@ def test_the_verdict_names_each_stream_over_a_bound_with_its_figures():
     assert [p.split()[0] for p in tight["problems"]] == ["tactile"]
 
 
+# An episode at which every stream went about 100 ms stale at once, with late ticks (a host stall).
+STALLED = {
+    "ticks": 50,
+    "late_ticks": 2,
+    "stale": {"follower": 3, "tactile": 2, "leader": 2},
+    "age_ms": {"follower": {"p99": 101.0}, "tactile": {"p99": 109.0}, "leader": {"p99": 102.0}},
+}
+
+
 def test_every_stream_over_at_once_with_late_ticks_is_said_to_be_the_host():
-    stalled = {
-        "ticks": 50,
-        "late_ticks": 2,
-        "stale": {"follower": 3, "tactile": 2, "leader": 2},
-        "age_ms": {"follower": {"p99": 101.0}, "tactile": {"p99": 109.0}, "leader": {"p99": 102.0}},
-    }
+    stalled = STALLED
     q = judge_quality(stalled, PERIODS, QualityBounds())
     assert q["degraded"] and q["host_stall"]
     assert "the host held back the recorder's real-time processes" in describe(q) and "not a device" in describe(q)
@@ -61,12 +65,7 @@ def test_every_stream_over_at_once_with_late_ticks_is_said_to_be_the_host():
 def test_a_host_stall_with_steal_time_is_said_to_be_the_hypervisor():
     # A VM whose host withheld its vCPUs (steal time over the episode): the message names the hypervisor, with the
     # figure; a little steal (below STEAL_NOTABLE_MS) keeps the in-guest explanation.
-    stalled = {
-        "ticks": 50,
-        "late_ticks": 1,
-        "stale": {"follower": 1, "tactile": 1, "leader": 1},
-        "age_ms": {"follower": {"p99": 99.0}, "tactile": {"p99": 104.0}, "leader": {"p99": 100.0}},
-    }
+    stalled = STALLED
     q = judge_quality({**stalled, "host_steal_ms": 212.0}, PERIODS, QualityBounds())
     assert q["host_stall"] and q["host_steal_ms"] == 212.0
     line = describe(q)

@@ -148,16 +148,17 @@ def describe(quality: Mapping[str, Any]) -> str:
     """One line for the person: which streams were over which bound, and what the host did meanwhile (every stream
     over at once with late ticks: the host stalled; steal time over the episode: the hypervisor)."""
     line = "degraded samples: " + "; ".join(quality.get("problems") or ["none"])
-    steal = quality.get("host_steal_ms")
-    stolen = steal is not None and steal >= STEAL_NOTABLE_MS
+    steal = quality.get("host_steal_ms") or 0.0
     hypervisor = (
-        f"the hypervisor kept this VM's CPUs off for {steal or 0.0:.0f} ms during the episode (steal time), when no "
-        "process in it runs, whatever its priority"
+        f"the hypervisor kept this VM's CPUs off for {steal:.0f} ms during the episode (steal time), when no process "
+        "in it runs, whatever its priority"
+        if steal >= STEAL_NOTABLE_MS
+        else None
     )
     see = "see docs/recording.md, 'When the host stalls'"
     if quality.get("host_stall"):
-        why = hypervisor if stolen else "the host held back the recorder's real-time processes (a saturated CPU)"
+        why = hypervisor or "the host held back the recorder's real-time processes (a saturated CPU)"
         return line + f". Every stream at once, with late ticks: {why}; {see}; not a device"
-    if stolen and quality.get("problems"):
+    if hypervisor and quality.get("problems"):
         return line + f". Meanwhile {hypervisor}; {see}"
     return line
