@@ -285,3 +285,58 @@ def test_the_in_process_simulated_rig_stays_available():
     with Rig(cfg, task="self_touch") as rig:
         assert type(rig.sim) is SimRig  # the world's threads in this process (debugging)
         assert rig.sim.ground_truth()["self_force"].shape == (P.n_tactile,)
+
+
+def test_the_simulated_hand_is_driven_with_the_worlds_servo_stiffness():
+    from tasa_data.hand import PWM_GLOBAL_MAX
+
+    rig = SimRig(task="pencil", condition={"diameter": 0.7, "angle": -20}, seed=1)
+    try:
+        cfg, p = rig.allegro_config(), rig.preset
+        # The driver's kp in PWM counts is the world's servo stiffness (what the generator and rollouts step) ...
+        assert cfg.kp == pytest.approx(p.kp_nm_per_rad * p.pwm_per_nm)
+        # ... through a V4's PWM-to-torque scale (hardware.md: PWM = torque x 1200).
+        assert rig.allegro.max_torque_nm == pytest.approx(PWM_GLOBAL_MAX / 1200.0)
+        assert 15.0 <= cfg.kd <= 30.0  # the vendor's range: what the 333 Hz loop on filtered joints carries
+    finally:
+        rig.stop()
+
+
+@pytest.mark.e2e
+def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset():
+    """The recorder's path: leader -> follower targets -> the driver's PD loop on the simulated hand. A reset teleports
+    the hand into the new trial's grip; the world holds still until the drivers have caught up, and the driver grips
+    as hard as the world's servo, so the lead stays in the pinch (it was flung out of the hand, or slid out of a grip
+    at the hold threshold, before)."""
+    from tasa_data.drivers.allegro.driver import AllegroHand
+    from tasa_data.drivers.dynamixel.driver import DynamixelLeader
+
+    with SimRig(task="pencil", condition={"diameter": 0.7, "angle": -20}, seed=4) as rig:
+        leader = DynamixelLeader(rig.leader_config(), serial=rig.leader_serial())
+        with leader, AllegroHand(rig.allegro_config()) as hand:
+
+            def forward(sim_s: float) -> None:
+                start = rig.stats()["sim_s"]
+                cap = time.monotonic() + 120.0
+                while rig.stats()["sim_s"] - start < sim_s and time.monotonic() < cap:
+                    ft = leader.follower_targets()
+                    if ft is not None:
+                        hand.set_targets(ft[0])
+                    time.sleep(0.005)
+
+            forward(0.5)
+            rig.reset_episode(seed=5)
+            with rig._lock:
+                settled = rig.world.grip_force().copy()  # the grip the world's own servo settled the trial with
+                t_reset = rig.world.t
+            time.sleep(0.1)
+            with rig._lock:
+                assert rig.world.t == t_reset  # held still while the drivers catch up
+            forward(0.5)
+            with rig._lock:
+                w = rig.world
+                grip, dropped, held = w.grip_force().copy(), w.dropped, w.held()
+            assert held and not dropped, f"grip {grip} N after the reset (settled {settled} N)"
+            i, j = w.i_idx, w.i_thb
+            ratio = min(grip[i], grip[j]) / min(settled[i], settled[j])
+            assert 0.6 < ratio < 1.6, f"the driver's grip {grip} N against the world servo's {settled} N"

@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tasa_data.datasets.tasks import get_task
-from tasa_data.hand import DEFAULT_PROFILE, HandProfile
+from tasa_data.hand import DEFAULT_PROFILE, PWM_GLOBAL_MAX, HandProfile
 from tasa_data.sim.operator import Operator
 from tasa_data.sim.presets import SimPreset, get_preset
 from tasa_data.sim.streams import episode_rng
@@ -60,6 +60,15 @@ _LEADER_BAUD = 1_000_000
 _LEADER_COUNTS_HZ = 500.0  # how often the sim-leader thread renews the shared leader counts
 _LEADER_COUNTS_SLOT = "leader_counts"
 _SIM_WATCHDOG_S = 1.0
+# The driver's damping on the simulated hand (PWM counts per rad/s; the vendor's defaults are 15..30). Its PD runs at
+# 333 Hz on filtered joints, which carries far less damping than the world's continuous servo (preset
+# damping_nms_per_rad x pwm_per_nm = 72): from about 50 on, a held pinch shakes loose.
+_SIM_KD_PWM = 30.0
+# After a reset the world holds still this long (wall s) while the drivers catch up with the new trial's teleported
+# joints and grip command: the leader's new counts reach the PD target, and the PD loop's filtered joints and velocity
+# settle on the jump. Stepped at once, the PD loop's first periods (the old target, the jump read as a velocity) kick
+# the fingers and fling a freshly gripped object out of the hand.
+_RESET_HOLD_S = 0.25
 # Ground truth kept for ground_truth_at(): at least 3 s at the world's nominal rate, with margin for the world
 # loop's catch-up bursts on a loaded host.
 _GT_HISTORY_S = 4.0
@@ -93,6 +102,7 @@ class SimRig:
         self._hand_socket = str(self._tmp / "hand.sock")
         self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
+        self._hold_until = 0.0  # monotonic s: the world holds still until then after a reset (reset_episode)
         self._started = False
         self._active_idx = list(profile.active_joint_indices)
         self._cpu_s = 0.0  # CPU time the world took (stepping and readout), for stats()
@@ -156,9 +166,11 @@ class SimRig:
             from tasa_data.drivers.allegro.can_link import CanLinkBus
 
             self._link_bus = CanLinkBus(self._hand_socket)
+        # PWM to torque as on a V4 at 12 V (hardware.md: PWM = torque x 1200), the world's scale for its servo's caps.
         self.allegro = SimulatedAllegro(
             self.channel, interface="virtual", handedness=prof.handedness, profile=prof,
             initial_q=self._q16, seed=self.seed, bus=self._link_bus,
+            max_torque_nm=PWM_GLOBAL_MAX / self.preset.pwm_per_nm,
         )  # fmt: skip
         self.allegro.set_dynamics(self._dynamics)
         self.xela = FakeXelaServer(
@@ -185,6 +197,9 @@ class SimRig:
         c0 = time.thread_time()
         with self._lock:
             w = self.world
+            if time.monotonic() < self._hold_until:  # a fresh trial settling in the drivers: no time passes yet
+                self._cpu_s += time.thread_time() - c0
+                return self._q16.copy(), self._qd16.copy()
             self._owed_s += dt
             n = int(self._owed_s / w.params.timestep_s + 1e-9)
             if n > 0:
@@ -208,7 +223,7 @@ class SimRig:
             c0 = time.thread_time()
             with self._lock:
                 obs = self.world.observe()
-                if self._expert is not None and self._operator_enabled:
+                if self._expert is not None and self._operator_enabled and time.monotonic() >= self._hold_until:
                     target = self._expert.command()
                     with self._plan_lock:
                         self._target = target
@@ -370,22 +385,31 @@ class SimRig:
         """AllegroConfig for this rig's simulated hand: its CAN link (PD loop in its own process by default), or
         its own virtual CAN channel with can_link=False.
 
-        The watchdog is looser than a real rig's (15 ms): the simulated hand's thread shares a possibly
-        loaded host with the world, and a late frame here is the host's fault, not a cable's.
+        The PD gains are the world's: kp the preset's servo stiffness in PWM counts (`sim_follower_gains()`), so the
+        driver's loop grips as hard as the servo the generator, the expert and the rollouts step (at the driver's
+        default kp of 600 a held pencil lead sat at the hold threshold and slipped out). The watchdog is looser than a
+        real rig's (15 ms): the simulated hand's thread shares a possibly loaded host with the world, and a late
+        frame here is the host's fault, not a cable's.
         """
         from tasa_data.drivers.allegro.driver import AllegroConfig
 
+        kp, kd = self.sim_follower_gains()
         if self.can_link:
             from tasa_data.drivers.allegro.can_link import INTERFACE
 
             return AllegroConfig(
                 interface=INTERFACE, channel=self.channel, bus_kwargs={"peer": self._hand_socket},
-                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S, simulated=True,
+                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S, simulated=True, kp=kp, kd=kd,
             )  # fmt: skip
         return AllegroConfig(
             interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S,
-            simulated=True,
+            simulated=True, kp=kp, kd=kd,
         )  # fmt: skip
+
+    def sim_follower_gains(self) -> tuple[float, float]:
+        """(kp PWM/rad, kd PWM s/rad) for the driver on this rig: kp the world servo's stiffness in PWM counts, kd what
+        the driver's 333 Hz loop carries stably (`_SIM_KD_PWM`)."""
+        return self.preset.kp_nm_per_rad * self.preset.pwm_per_nm, _SIM_KD_PWM
 
     def xela_config(self):
         """XelaConfig pointing at this rig's fake XELA server (start the rig first: the port is chosen then)."""
@@ -423,6 +447,8 @@ class SimRig:
                          "_raw", "_gt", "_gt_history"):  # fmt: skip
                 setattr(self, name, getattr(fresh, name))
             q16 = self._q16.copy()
+            self._hold_until = time.monotonic() + _RESET_HOLD_S
+            self._t0 = self._hold_until  # the operator's plan starts once the world moves
         # Outside the world lock: the hand's thread holds its own lock while it steps the world.
         self.allegro.set_q(q16)
 
