@@ -2,7 +2,8 @@
 
 Records back-to-back episodes through the real session, writer thread included, in four passes:
 - `sim`: the simulated rig (the world and the simulated devices, in their sim-world process with `--readers process`,
-  as threads of the recorder with `--readers thread`);
+  as threads of the recorder with `--readers thread`), self-touch or, with `--sim_task pencil` (coin, clip), the
+  expert demonstrating the task's first training cell;
 - `sim+busy`: the simulated rig with two busy processes beside it;
 - `fake`: the wire-level fakes without the world (closer to a real rig);
 - `fake+hog`: the fake rig while a thread of the recorder holds the GIL for tens of ms five times a second;
@@ -18,6 +19,7 @@ as the quality gate uses it); then a Markdown table of the same figures. The qua
 episodes here (they are counted), so a pass always runs to its end.
 
     python benchmarks/bench_record.py [--pass_s 60] [--episode_s 10] [--passes sim,fake,fake+hog,fake+busy]
+    python benchmarks/bench_record.py --passes sim --sim_task pencil --compare_s 0   # the sim-world CPU on pencil
     make bench BENCH=record BENCH_ARGS="--pass_s 30"
 """
 
@@ -96,7 +98,13 @@ def busy_processes(n: int):
 
 
 def _record_pass(
-    tag: str, total_s: float, episode_s: float, clocks: list[str], compare_s: float = 0.0, readers: str = "process"
+    tag: str,
+    total_s: float,
+    episode_s: float,
+    clocks: list[str],
+    compare_s: float = 0.0,
+    readers: str = "process",
+    sim_task: str = "self_touch",
 ) -> dict:
     """Record total_s of back-to-back episodes for one pass; with compare_s, then lerobot-record's pacing.
 
@@ -114,7 +122,9 @@ def _record_pass(
     backend = "sim" if tag.startswith("sim") else "fake"
     frames = int(episode_s * FPS)
     n_episodes = max(int(total_s // episode_s), len(clocks))
-    task = get_task("self_touch")
+    # The sim passes' task (--sim_task): an object task on its first training cell, as a recorded demonstration.
+    task = get_task(sim_task if backend == "sim" else "self_touch")
+    condition = next((c for c in task.conditions() if task.is_train(c)), {}) if task.axes else {}
     late: dict[str, list[np.ndarray]] = {c: [] for c in clocks}
     ages: dict[str, dict[str, list[np.ndarray]]] = {c: {} for c in clocks}
     missed = dict.fromkeys(clocks, 0)
@@ -130,7 +140,7 @@ def _record_pass(
         gc.collect()  # as tasa-record does before the devices connect
         rig_config = RigConfig().with_backend(backend)
         rig_config.reader_isolation = readers
-        rig = Rig(rig_config, task=task.name).connect()
+        rig = Rig(rig_config, task=task.name, condition=condition or None).connect()
         periods = rig_periods_ms(rig.config)
         settings = SessionSettings(
             episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9, keep_degraded=True
@@ -141,7 +151,7 @@ def _record_pass(
         with load as hog, floor, AsyncEpisodeWriter(writer) as aw:
             wall0, cpu0 = time.monotonic(), _cpu_s()
             hand0 = _hand_sets(rig)
-            session = RecordingSession(rig, aw, task, {}, settings, control)
+            session = RecordingSession(rig, aw, task, condition, settings, control)
             orig_record = session.record_episode
 
             def record_episode(attempt: int, saved: int):
@@ -296,6 +306,12 @@ def _flags(ap) -> None:
         default="process",
         help="comma-separated, of process, thread: where the leader and XELA readers run (each pass once per value)",
     )
+    ap.add_argument(
+        "--sim_task",
+        default="self_touch",
+        choices=["self_touch", "pencil", "coin", "clip"],
+        help="the sim passes' task (an object task on its first training cell; default self_touch)",
+    )
 
 
 def main() -> int:
@@ -330,7 +346,7 @@ def main() -> int:
             up = os.getloadavg()[0]
             compare = args.compare_s if tag == "fake" and mode == readers[0] else 0.0
             try:
-                p = _record_pass(tag, pass_s, episode_s, clocks, compare_s=compare, readers=mode)
+                p = _record_pass(tag, pass_s, episode_s, clocks, compare_s=compare, readers=mode, sim_task=args.sim_task)
             except Exception as e:  # a rig that does not connect: the other passes still run
                 print(f"[{label}] pass FAILED: {e}", file=sys.stderr)
                 failed.append(label)

@@ -109,18 +109,36 @@ class TipKinematics:
     def __init__(self, world: MujocoWorld):
         self.model, self.hand = world.model, world.hand
         self.data = mujoco.MjData(world.model)
+        # The scratch data's arrays once (each MjData attribute read makes a new view), indexed by slices where the
+        # joints and the tip sites are runs: the expert calls this 3 times a command, 9 poses each.
+        d = self.data
+        self._qpos, self._site_xpos, self._site_xmat = d.qpos, d.site_xpos, d.site_xmat
+        self._q_at = _as_slice(self.hand.qpos_adr)
+        self._sites = _as_slice(self.hand.tip_site_ids)
+        self._n_sites = len(self.hand.tip_site_ids)
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tip_pos (B, tips, 3), tip_rot (B, tips, 3, 3)) at joints q (B, n)."""
-        d, ids = self.data, self.hand.tip_site_ids
-        pos = np.empty((len(q), len(ids), 3))
-        rot = np.empty((len(q), len(ids), 3, 3))
-        for b, qb in enumerate(q):
-            d.qpos[self.hand.qpos_adr] = qb
-            mujoco.mj_kinematics(self.model, d)
-            pos[b] = d.site_xpos[ids]
-            rot[b] = d.site_xmat[ids].reshape(-1, 3, 3)
-        return pos, rot
+        m, d, qpos, xpos, xmat, q_at, sites = (
+            self.model, self.data, self._qpos, self._site_xpos, self._site_xmat, self._q_at, self._sites
+        )
+        n, k = len(q), self._n_sites
+        pos = np.empty((n, k, 3))
+        rot = np.empty((n, k, 9))
+        for b in range(n):
+            qpos[q_at] = q[b]
+            mujoco.mj_kinematics(m, d)
+            pos[b] = xpos[sites]
+            rot[b] = xmat[sites]
+        return pos, rot.reshape(n, k, 3, 3)
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A run of consecutive indices as a slice (a view to read or write), anything else as it is."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
 
 
 def pinch_frames(

@@ -102,6 +102,8 @@ class SimRig:
         self._hand_socket = str(self._tmp / "hand.sock")
         self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
+        self._counts_key: bytes | None = None  # the target whose leader counts are cached (_leader_counts)
+        self._counts_cache: list[int] = []
         self._hold_until = 0.0  # monotonic s: the world holds still until then after a reset (reset_episode)
         self._started = False
         self._active_idx = list(profile.active_joint_indices)
@@ -187,7 +189,13 @@ class SimRig:
                     k = int((t - self._t0) * self.preset.command_hz)
                     target = self._plan[min(max(k, 0), len(self._plan) - 1)]
                 self._target = target
-        return [int(c) for c in self.calibration.follower_to_counts(self._target)]
+        # The counts of the last target again while it holds (the sim-leader thread asks at 500 Hz, the expert moves
+        # the target at 100 Hz and a held plan step lasts 10 ms).
+        key = self._target.tobytes()
+        if key != self._counts_key:  # the counts before the key: a thread that sees the new key sees its counts
+            self._counts_cache = [int(c) for c in self.calibration.follower_to_counts(self._target)]
+            self._counts_key = key
+        return list(self._counts_cache)
 
     def _dynamics(self, tau16: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The hand's integrator hook (its thread, its lock held): step the world dt under the motor torque.

@@ -376,7 +376,8 @@ class SimulatedAllegro:
             if self._dyn is None:
                 self._integrate(now)
             f = msg_id - proto.SET_TORQUE
-            values = np.clip(proto.decode_torques(data), -PWM_GLOBAL_MAX, PWM_GLOBAL_MAX)
+            # Clamped in Python: four ints, 1,332 times a second (np.clip's call costs more than the work).
+            values = [min(max(v, -PWM_GLOBAL_MAX), PWM_GLOBAL_MAX) for v in proto.decode_torques(data)]
             with self._lock:
                 self._pwm[f * JOINTS_PER_FINGER : (f + 1) * JOINTS_PER_FINGER] = values
         elif msg_id == proto.SET_PERIOD and len(data) == proto.PERIOD_DLC:

@@ -77,7 +77,8 @@ def resting_counts(n_taxels: int, seed: int = 0) -> npt.NDArray[np.float64]:
 
 
 def _hex(counts: npt.NDArray[np.int64]) -> str:
-    return ",".join(map("{:04X}".format, counts.tolist()))
+    """The counts (0..0xFFFF) as the server's "data" field: 4 upper-case hex digits each, comma-separated."""
+    return counts.astype(">u2").tobytes().hex(",", 2).upper()
 
 
 class FakeXelaServer:
