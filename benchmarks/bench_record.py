@@ -346,7 +346,9 @@ def main() -> int:
             up = os.getloadavg()[0]
             compare = args.compare_s if tag == "fake" and mode == readers[0] else 0.0
             try:
-                p = _record_pass(tag, pass_s, episode_s, clocks, compare_s=compare, readers=mode, sim_task=args.sim_task)
+                p = _record_pass(
+                    tag, pass_s, episode_s, clocks, compare_s=compare, readers=mode, sim_task=args.sim_task
+                )
             except Exception as e:  # a rig that does not connect: the other passes still run
                 print(f"[{label}] pass FAILED: {e}", file=sys.stderr)
                 failed.append(label)
