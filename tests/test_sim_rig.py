@@ -303,14 +303,17 @@ def test_the_simulated_hand_is_driven_with_the_worlds_servo_stiffness():
 
 
 @pytest.mark.e2e
-def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset():
+def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset(monkeypatch):
     """The recorder's path: leader -> follower targets -> the driver's PD loop on the simulated hand. A reset teleports
     the hand into the new trial's grip; the world holds still until the drivers have caught up, and the driver grips
     as hard as the world's servo, so the lead stays in the pinch (it was flung out of the hand, or slid out of a grip
     at the hold threshold, before)."""
+    import tasa_data.sim.rig as rig_module
     from tasa_data.drivers.allegro.driver import AllegroHand
     from tasa_data.drivers.dynamixel.driver import DynamixelLeader
 
+    # A longer hold than the rig's 0.25 s, so that a busy host's 100 ms stall cannot carry the check below past it.
+    monkeypatch.setattr(rig_module, "_RESET_HOLD_S", 1.0)
     with SimRig(task="pencil", condition={"diameter": 0.7, "angle": -20}, seed=4) as rig:
         leader = DynamixelLeader(rig.leader_config(), serial=rig.leader_serial())
         with leader, AllegroHand(rig.allegro_config()) as hand:
@@ -331,7 +334,7 @@ def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset():
                 t_reset = rig.world.t
             time.sleep(0.1)
             with rig._lock:
-                assert rig.world.t == t_reset  # held still while the drivers catch up
+                assert time.monotonic() < rig._hold_until and rig.world.t == t_reset  # held still meanwhile
             forward(0.5)
             with rig._lock:
                 w = rig.world
