@@ -17,8 +17,9 @@ the expert (`tasa_data.sim.expert.Expert`, no DART noise: a recorded session is 
 which reads the world's state and moves the leader.
 
 Threads (owned and stopped by the rig): `sim-world` reads the taxels and the ground truth at the tactile
-rate (and runs the object expert), `sim-operator` keeps the self-touch plan ahead of real time; the fakes
-run their own, and the hand's thread steps the world. A thread that dies is kept for `error()`.
+rate (and runs the object expert), each time just after one of the hand's position sets; `sim-operator` keeps
+the self-touch plan ahead of real time; the fakes run their own, and the hand's thread steps the world. A thread
+that dies is kept for `error()`.
 
 Where it runs: `tasa-record --rig sim` does not build this class in the recorder's process (whose GIL every
 recorder thread shares: there the simulated hand streamed far below its 333 Hz). `tasa_data.sim.host.SimRigProcess`
@@ -69,6 +70,7 @@ _SIM_KD_PWM = 30.0
 # settle on the jump. Stepped at once, the PD loop's first periods (the old target, the jump read as a velocity) kick
 # the fingers and fling a freshly gripped object out of the hand.
 _RESET_HOLD_S = 0.25
+_ALIGN_WAIT_S = 0.004  # the world's readout waits at most this for the hand's next position set (one 3 ms period)
 # Ground truth kept for ground_truth_at(): at least 3 s at the world's nominal rate, with margin for the world
 # loop's catch-up bursts on a loaded host.
 _GT_HISTORY_S = 4.0
@@ -244,6 +246,11 @@ class SimRig:
             if delay < -0.5:  # far behind (a loaded host): skip ahead instead of bursting
                 next_t = time.monotonic()
             self._stop.wait(max(0.0, delay))
+            # Start right after the hand's next position set (at most one stream period later): the readout and the
+            # expert then hold this process's GIL in the 3 ms before the set after it, not while one is due.
+            sent = self.allegro.poses_sent
+            sent.clear()
+            sent.wait(_ALIGN_WAIT_S)
 
     def _leader_counts_loop(self) -> None:
         board, period = self._counts_board, 1.0 / _LEADER_COUNTS_HZ

@@ -134,6 +134,8 @@ class SimulatedAllegro:
         self._thread: threading.Thread | None = None
         self._t_integrated = time.monotonic()
         self.pose_sets_sent = 0
+        # Set each time a position set goes out: work sharing this process can start in the 3 ms before the next.
+        self.poses_sent = threading.Event()
         self.late_periods = 0
         self.late_sets = 0
         self.frames_dropped = 0
@@ -423,6 +425,7 @@ class SimulatedAllegro:
                     self._integrate(now)
                     self._send_poses(range(self._nf))
                     self.pose_sets_sent += 1
+                    self.poses_sent.set()
                     next_t += period
                     if behind >= 1:  # read the torques answering the backlog, so neither queue fills up
                         for _ in range(64):
