@@ -119,15 +119,8 @@ class TipKinematics:
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(tip_pos (B, tips, 3), tip_rot (B, tips, 3, 3)) at joints q (B, n)."""
-        m, d, qpos, xpos, xmat, q_at, sites = (
-            self.model,
-            self.data,
-            self._qpos,
-            self._site_xpos,
-            self._site_xmat,
-            self._q_at,
-            self._sites,
-        )
+        m, d, q_at, sites = self.model, self.data, self._q_at, self._sites
+        qpos, xpos, xmat = self._qpos, self._site_xpos, self._site_xmat
         n, k = len(q), self._n_sites
         pos = np.empty((n, k, 3))
         rot = np.empty((n, k, 9))
