@@ -28,12 +28,16 @@ def test_an_episodes_cyclic_garbage_is_collected_at_the_next_boundary_and_the_he
         gc.disable()  # so that only the boundary collects (an automatic young collection could do it first)
         try:
             during_episode = _cycle()
+            survivor = [_Node()]  # allocated during the episode, still alive at the boundary
             assert during_episode() is not None
             RecordingSession._settle_heap(session)
             assert during_episode() is None  # collected at the boundary
         finally:
             gc.enable()
-        assert gc.get_freeze_count() >= frozen and gc.garbage == []
+        # The survivors are frozen: out of the collector's generations. (The freeze count itself is not compared with
+        # the first boundary's: frozen objects that other threads drop meanwhile are freed and leave it.)
+        assert gc.get_freeze_count() > 0 and gc.garbage == []
+        assert not any(o is survivor for o in gc.get_objects())
     finally:
         gc.unfreeze()
 
