@@ -124,7 +124,7 @@ def _record_pass(
     n_episodes = max(int(total_s // episode_s), len(clocks))
     # The sim passes' task (--sim_task): an object task on its first training cell, as a recorded demonstration.
     task = get_task(sim_task if backend == "sim" else "self_touch")
-    condition = next((c for c in task.conditions() if task.is_train(c)), {}) if task.axes else {}
+    condition = next(c for c in task.conditions() if task.is_train(c))  # self-touch: its one empty condition
     late: dict[str, list[np.ndarray]] = {c: [] for c in clocks}
     ages: dict[str, dict[str, list[np.ndarray]]] = {c: {} for c in clocks}
     missed = dict.fromkeys(clocks, 0)
@@ -140,7 +140,7 @@ def _record_pass(
         gc.collect()  # as tasa-record does before the devices connect
         rig_config = RigConfig().with_backend(backend)
         rig_config.reader_isolation = readers
-        rig = Rig(rig_config, task=task.name, condition=condition or None).connect()
+        rig = Rig(rig_config, task=task.name, condition=condition).connect()
         periods = rig_periods_ms(rig.config)
         settings = SessionSettings(
             episodes=n_episodes, episode_frames=frames, baseline_s=0.5, progress_every_s=1e9, keep_degraded=True

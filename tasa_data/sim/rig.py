@@ -408,17 +408,15 @@ class SimRig:
         """
         from tasa_data.drivers.allegro.driver import AllegroConfig
 
-        kp, kd = self.sim_follower_gains()
+        interface, bus_kwargs = "virtual", {}
         if self.can_link:
             from tasa_data.drivers.allegro.can_link import INTERFACE
 
-            return AllegroConfig(
-                interface=INTERFACE, channel=self.channel, bus_kwargs={"peer": self._hand_socket},
-                handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S, simulated=True, kp=kp, kd=kd,
-            )  # fmt: skip
+            interface, bus_kwargs = INTERFACE, {"peer": self._hand_socket}
+        kp, kd = self.sim_follower_gains()
         return AllegroConfig(
-            interface="virtual", channel=self.channel, handedness=self.profile.handedness, watchdog_s=_SIM_WATCHDOG_S,
-            simulated=True, kp=kp, kd=kd,
+            interface=interface, channel=self.channel, bus_kwargs=bus_kwargs, handedness=self.profile.handedness,
+            watchdog_s=_SIM_WATCHDOG_S, simulated=True, kp=kp, kd=kd,
         )  # fmt: skip
 
     def sim_follower_gains(self) -> tuple[float, float]:
