@@ -102,6 +102,21 @@ def test_steal_time_is_read_from_proc_stat_where_the_kernel_reports_it(tmp_path,
     assert host_floor.steal_ms() is None
 
 
+def test_a_floor_probe_whose_figures_are_never_read_leaves_no_file_behind(tmp_path, monkeypatch):
+    import tempfile
+
+    from tasa_data.recorders.host_floor import HostFloor
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with HostFloor(period_s=0.002):
+        pass  # a test that passes never asks for the figures
+    assert list(tmp_path.iterdir()) == []
+    with HostFloor(period_s=0.002) as floor:
+        pass
+    assert floor.result()["period_ms"] == pytest.approx(2.0)  # still readable after the file went
+    assert list(tmp_path.iterdir()) == []
+
+
 def host_floor_steal_reported() -> bool:
     from tasa_data.recorders.host_floor import steal_ms
 

@@ -99,6 +99,7 @@ def _leader_fake(ctx: RigContext, cfg: DynamixelLeaderConfig):
 
 
 def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
+    import shutil
     import tempfile
 
     from tasa_data.drivers.allegro.can_link import INTERFACE, CanLinkBus
@@ -110,7 +111,7 @@ def _allegro_fake(ctx: RigContext, cfg: AllegroConfig):
     # with a real adapter.
     link_dir = tempfile.mkdtemp(prefix="tasa-fake-can-")
     hand_socket = os.path.join(link_dir, "hand.sock")
-    ctx.cleanup.append(lambda: os.rmdir(link_dir) if os.path.isdir(link_dir) else None)
+    ctx.cleanup.append(lambda: shutil.rmtree(link_dir, ignore_errors=True))  # with a socket a killed peer left
     if _readers_apart(ctx):
         from tasa_data.drivers.allegro.protocol import AllegroError
         from tasa_data.drivers.reader_process import SIM_DEVICE_PRIORITY, ReaderProcess, RemoteFake

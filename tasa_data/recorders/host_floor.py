@@ -71,6 +71,7 @@ class HostFloor:
         self._psi1: int | None = None
         self._steal0: float | None = None
         self._steal1: float | None = None
+        self._lateness_ms: Any = None
         self._result: dict[str, Any] | None = None
 
     def __enter__(self) -> HostFloor:
@@ -92,13 +93,11 @@ class HostFloor:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
+        self._lateness_ms = self._collect()
 
-    def result(self) -> dict[str, Any]:
-        """Bare-loop lateness p50/p99/max (ms), wake-ups over 2 ms late (%), time in such stalls (%), periods
-        missed (woken a whole period late or more), wake-ups, the CPU pressure over the section (%, None
-        without PSI) and the steal time over it (% of the vCPUs' time, None where the kernel does not say)."""
-        if self._result is not None:
-            return self._result
+    def _collect(self) -> Any:
+        """The child's lateness samples (ms), read once and the scratch file removed, so that a section whose
+        figures are never asked for leaves nothing behind in the temp folder."""
         import numpy as np
 
         a = np.zeros(0)
@@ -108,8 +107,22 @@ class HostFloor:
             except (OSError, ValueError, EOFError):
                 a = np.zeros(0)  # the probe did not get to write (it was starved or killed)
             finally:
-                os.unlink(self._out)
+                try:
+                    os.unlink(self._out)
+                except OSError:
+                    pass
                 self._out = None
+        return a
+
+    def result(self) -> dict[str, Any]:
+        """Bare-loop lateness p50/p99/max (ms), wake-ups over 2 ms late (%), time in such stalls (%), periods
+        missed (woken a whole period late or more), wake-ups, the CPU pressure over the section (%, None
+        without PSI) and the steal time over it (% of the vCPUs' time, None where the kernel does not say)."""
+        if self._result is not None:
+            return self._result
+        import numpy as np
+
+        a = self._lateness_ms if self._lateness_ms is not None else self._collect()
         total_ms = max(float(a.size) * self.period_s * 1e3 + float(a.sum()), 1e-9)
         wall_s = max(self._t1 - self._t0, 1e-9)
         pressure = None
