@@ -343,3 +343,42 @@ def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset(monkeyp
             i, j = w.i_idx, w.i_thb
             ratio = min(grip[i], grip[j]) / min(settled[i], settled[j])
             assert 0.6 < ratio < 1.6, f"the driver's grip {grip} N against the world servo's {settled} N"
+
+
+def test_the_shared_leader_counts_are_the_operators_plan_step_renewed_once_per_step():
+    with SimRig(seed=3) as rig:  # self-touch: a scripted plan, one step per 1/command_hz
+        _, slot = rig.leader_counts_board()
+        board = rig._counts_board
+        hz = rig.preset.command_hz
+        time.sleep(0.2)
+        n0, t0 = board.published[slot], time.monotonic()
+        checked = 0
+        while time.monotonic() - t0 < 1.0:
+            counts, t_ns = board.read(slot)
+            k = int((t_ns / 1e9 - rig._t0) * hz)
+            with rig._plan_lock:
+                steps = [rig._plan[min(max(j, 0), len(rig._plan) - 1)] for j in (k - 1, k)]
+            # the step current when the counts were published (or the one before, at a step's boundary)
+            assert any(np.array_equal(counts, rig.calibration.follower_to_counts(s)) for s in steps)
+            checked += 1
+            time.sleep(0.013)
+        renewals = (board.published[slot] - n0) / (time.monotonic() - t0)
+    assert checked > 10
+    # Once per plan step (the thread sleeps to just after each boundary), not at a fixed high rate.
+    assert renewals <= 1.3 * hz + 25
+
+
+def test_the_experts_target_reaches_the_shared_leader_counts_when_it_is_set():
+    with SimRig(task="pencil", condition={"diameter": 2.0, "angle": 0}, seed=3) as rig:
+        _, slot = rig.leader_counts_board()
+        board = rig._counts_board
+        moved = _wait(lambda: board.published[slot] > 5)
+        assert moved
+        # The world loop sets each target under the plan lock and wakes the sim-leader thread; the counts follow.
+        for _ in range(20):
+            with rig._plan_lock:
+                target = rig._target.copy()
+            want = rig.calibration.follower_to_counts(target)
+            assert _wait(lambda want=want, target=target: np.array_equal(board.read(slot)[0], want)
+                         or not np.array_equal(rig._target, target))  # fmt: skip
+            time.sleep(0.011)

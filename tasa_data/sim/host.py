@@ -299,8 +299,8 @@ class SimRigProcess:
         )
 
     def leader_counts_board(self) -> tuple[dict[str, Any], str]:
-        """The leader's servo counts in shared memory (renewed at 500 Hz in the sim-world process): (the board's
-        `describe()`, its slot), for a fake chain in the leader's reader process (pass the board's fd)."""
+        """The leader's servo counts in shared memory (renewed in the sim-world process as the operator moves): (the
+        board's `describe()`, its slot), for a fake chain in the leader's reader process (pass the board's fd)."""
         if self._counts is None:
             raise SimulatorError(f"the {self.where} is not started: call start() first")
         return self._counts.describe(), _COUNTS_SLOT

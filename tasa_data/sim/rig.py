@@ -58,7 +58,9 @@ log = logging.getLogger(__name__)
 _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
-_LEADER_COUNTS_HZ = 500.0  # how often the sim-leader thread renews the shared leader counts
+# The sim-leader thread renews the shared leader counts when the operator's target moves: at once when the expert
+# sets one (the world loop, 100 Hz), just after each plan step's boundary for a scripted plan, and at least this often.
+_LEADER_IDLE_S = 0.05
 _LEADER_COUNTS_SLOT = "leader_counts"
 _SIM_WATCHDOG_S = 1.0
 # The driver's damping on the simulated hand (PWM counts per rad/s; the vendor's defaults are 15..30). Its PD runs at
@@ -105,6 +107,7 @@ class SimRig:
         self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
         self._counts_key: bytes | None = None  # the target whose leader counts are cached (_leader_counts)
+        self._target_moved = threading.Event()  # the expert set a new target, or a reset or toggle changed it
         self._counts_cache: list[int] = []
         self._hold_until = 0.0  # monotonic s: the world holds still until then after a reset (reset_episode)
         self._started = False
@@ -191,8 +194,8 @@ class SimRig:
                     k = int((t - self._t0) * self.preset.command_hz)
                     target = self._plan[min(max(k, 0), len(self._plan) - 1)]
                 self._target = target
-        # The counts of the last target again while it holds (the sim-leader thread asks at 500 Hz, the expert moves
-        # the target at 100 Hz and a held plan step lasts 10 ms).
+        # The counts of the last target again while it holds (an in-process chain asks at its read rate, the expert
+        # moves the target at 100 Hz and a held plan step lasts 10 ms).
         key = self._target.tobytes()
         if key != self._counts_key:  # the counts before the key: a thread that sees the new key sees its counts
             self._counts_cache = [int(c) for c in self.calibration.follower_to_counts(self._target)]
@@ -237,6 +240,7 @@ class SimRig:
                     target = self._expert.command()
                     with self._plan_lock:
                         self._target = target
+                    self._target_moved.set()
                 self._raw = obs.raw
                 self._gt = self._ground_truth_of(obs)
                 self._gt_history.append(self._gt)
@@ -253,16 +257,29 @@ class SimRig:
             sent.wait(_ALIGN_WAIT_S)
 
     def _leader_counts_loop(self) -> None:
-        board, period = self._counts_board, 1.0 / _LEADER_COUNTS_HZ
+        board = self._counts_board
         while not self._stop.is_set():
+            self._target_moved.clear()  # before the read: a target set meanwhile wakes the wait below at once
             counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
             board.publish(self._counts_slot, counts, time.monotonic_ns())
-            self._stop.wait(period)
+            self._target_moved.wait(self._until_next_target())
+
+    def _until_next_target(self) -> float:
+        """How long the leader's counts hold (s): to just after the scripted plan's next step, or `_LEADER_IDLE_S`
+        where the expert sets each target (it then wakes the sim-leader thread itself)."""
+        if self._expert is not None or not self._operator_enabled:
+            return _LEADER_IDLE_S
+        hz = self.preset.command_hz
+        now = time.monotonic()
+        k = math.floor((now - self._t0) * hz)
+        due = self._t0 + (max(k, -1) + 1) / hz  # in a reset's hold (_t0 ahead) the plan's first step at _t0
+        return min(_LEADER_IDLE_S, max(0.0, due - now) + 1e-4)
 
     def leader_counts_board(self) -> tuple[dict[str, Any], str]:
         """The leader's servo counts in shared memory, for a fake chain in another process (the leader's reader
         process, which gets the board's fd with `pass_fds`): (the board's `describe()`, its slot). The
-        `sim-leader` thread renews them at 500 Hz from the operator, as the in-process chain's source does."""
+        `sim-leader` thread renews them whenever the operator's target moves, from the same source as the in-process
+        chain's."""
         if self._counts_board is None:
             from tasa_data.drivers.board import SampleBoard, SlotSpec
 
@@ -280,7 +297,7 @@ class SimRig:
         self.chain = chain
 
     def serve_leader_counts(self, board: Any, slot: str = _LEADER_COUNTS_SLOT) -> None:
-        """Renew the leader's counts in `board`'s int64 `slot` (one per servo id) at 500 Hz from the operator: a
+        """Renew the leader's counts in `board`'s int64 `slot` (one per servo id) as the operator moves: a
         board made elsewhere (the sim-world process gets the recorder's by fd, `tasa_data.sim.host`), which this rig
         then owns and closes at stop()."""
         board.spec(slot)  # raises for a slot the board does not have
@@ -462,6 +479,7 @@ class SimRig:
             q16 = self._q16.copy()
             self._hold_until = time.monotonic() + _RESET_HOLD_S
             self._t0 = self._hold_until  # the operator's plan starts once the world moves
+        self._target_moved.set()  # the new trial's first target to the leader now
         # Outside the world lock: the hand's thread holds its own lock while it steps the world.
         self.allegro.set_q(q16)
 
@@ -480,6 +498,7 @@ class SimRig:
     def set_operator_enabled(self, enabled: bool) -> None:
         """Off: the leader holds still where it is (policy rollouts command the hand directly)."""
         self._operator_enabled = bool(enabled)
+        self._target_moved.set()
 
     def success(self) -> bool | None:
         """The object task's success predicate so far (None for self-touch)."""

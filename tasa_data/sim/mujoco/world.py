@@ -139,6 +139,7 @@ class MujocoWorld:
         self.success = False
         self.dropped = False
         self._release_timer = 0.0
+        self._task_dt = 0.0  # world time since the task's state was last judged
         if self.spec is not None:
             quat = np.empty(4)
             mujoco.mju_mat2Quat(quat, np.ascontiguousarray(self.placement.object_rot).ravel())
@@ -158,6 +159,7 @@ class MujocoWorld:
             self.success = False
             self.dropped = False
             self._release_timer = 0.0
+            self._task_dt = 0.0
 
     def _place_fixture(self, pos: np.ndarray, rot: np.ndarray) -> None:
         """Put the (static) fixture at pos with axes rot, jittered in its local x and y by the preset."""
@@ -208,7 +210,12 @@ class MujocoWorld:
         self.t += dt
         self._sensor_dt += dt
         if self.spec is not None:
-            self._update_task(dt)
+            # The task's state (held, success, the drop timer) once per world step at most: the rig steps a driver
+            # period (3 ms) at a time, and reading the grip's contact forces costs as much as the physics does.
+            self._task_dt += dt
+            if self._task_dt >= self.preset.dt_s - 1e-9:
+                self._update_task(self._task_dt)
+                self._task_dt = 0.0
 
     def run(self, q_cmd: np.ndarray, duration_s: float) -> None:
         """Hold the target q_cmd for duration_s (whole world steps)."""
