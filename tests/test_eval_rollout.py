@@ -276,3 +276,20 @@ def test_rollout_cli_takes_the_documented_conditions_and_checks_batch_size(capsy
         rollout_cli._conditions("[{diameter")
     assert rollout_cli.main(["--policy.path=ckpt", "--batch_size=0"]) != 0
     assert "--batch_size and --workers must be positive" in capsys.readouterr().err
+
+
+def test_loading_a_saved_policy_leaves_nothing_in_the_temp_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    from tasa_data.evaluation.policy_io import load_pretrained
+    from tasa_data.policies import checkpoints
+
+    folder = motion_checkpoint(tmp_path, "rt_self")  # a motion policy that loads its self-touch FCN too
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    policy = load_pretrained(folder, expect=("tasa_motion",))
+    assert policy.config.type == "tasa_motion" and policy.config.variant == "rt_self"
+    assert list(scratch.iterdir()) == []  # lerobot's own config loader leaves a copy of config.json per load
+    with pytest.raises(FileNotFoundError, match="pretrained_model"):
+        checkpoints.load_config(tmp_path)

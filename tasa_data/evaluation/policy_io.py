@@ -45,10 +45,11 @@ def load_pretrained(path: str | Path, expect: tuple[str, ...] = ()) -> Any:
         if not nested:
             raise PolicyLoadError(f"{path} holds no config.json: pass the checkpoint's pretrained_model folder")
         path = nested[-1].parent
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
 
-    cfg = PreTrainedConfig.from_pretrained(str(path))
+    from tasa_data.policies.checkpoints import load_config
+
+    cfg = load_config(path)
     if expect and cfg.type not in expect:
         raise PolicyLoadError(f"{path} is a {cfg.type!r} checkpoint; expected {' or '.join(expect)}")
     device = torch_device()

@@ -31,6 +31,36 @@ def save_pretrained(directory: Path, policy: Any, preprocessor: Any, postprocess
     return directory
 
 
+def load_config(directory: str | Path) -> Any:
+    """The policy config saved in `directory` (a pretrained_model folder), as `PreTrainedConfig.from_pretrained`
+    parses it, without the copy of config.json that lerobot 0.6.1 leaves in the temp folder on every load
+    (`NamedTemporaryFile(delete=False)`, never removed: a paper run left hundreds). Local folders only: the toolkit
+    never loads from the Hub. Pass the result as `from_pretrained(directory, config=...)`."""
+    import tempfile
+
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    path = Path(directory) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: pass a saved policy's pretrained_model folder")
+    config = json.loads(path.read_text())
+    policy_type = config.pop("type", None)
+    if policy_type is None:
+        raise ValueError(f"{path} has no 'type' field: not a lerobot policy config")
+    try:
+        config_cls = PreTrainedConfig.get_choice_class(policy_type)
+    except Exception as e:
+        raise ValueError(
+            f"policy type {policy_type!r} in {path} is not registered (known: {PreTrainedConfig.get_known_choices()})"
+        ) from e
+    with tempfile.TemporaryDirectory(prefix="tasa-config-") as tmp:
+        copy = Path(tmp) / "config.json"
+        copy.write_text(json.dumps(config))
+        with draccus.config_type("json"):
+            return draccus.parse(config_cls, str(copy), args=[])
+
+
 def save_checkpoint(
     output_dir: Path,
     step: int,

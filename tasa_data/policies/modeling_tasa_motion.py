@@ -268,7 +268,11 @@ class TasaMotionPolicy(PreTrainedPolicy):
                     f"tasa_motion variant {cfg.variant!r} needs a trained self-touch model: pass "
                     "--policy.selftouch_path=<tasa_selftouch pretrained_model folder>"
                 )
-            st = TasaSelftouchPolicy.from_pretrained(cfg.selftouch_path, device="cpu")
+            from tasa_data.policies.checkpoints import load_config
+
+            st = TasaSelftouchPolicy.from_pretrained(
+                cfg.selftouch_path, config=load_config(cfg.selftouch_path), device="cpu"
+            )
             st_cfg = st.config
             if (st_cfg.profile.n_joints, st_cfg.profile.n_tactile) != (self.n_joints, self.n_tactile):
                 raise ValueError(

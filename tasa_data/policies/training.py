@@ -227,7 +227,8 @@ def build_or_resume(
 ) -> tuple[Any, Any, dict]:
     """A new policy scaled from the train split, or the one saved in `resume_from`; on `device`."""
     if resume_from is not None:
-        policy = policy_cls.from_pretrained(resume_from / checkpoints.PRETRAINED_DIR)
+        folder = resume_from / checkpoints.PRETRAINED_DIR
+        policy = policy_cls.from_pretrained(folder, config=checkpoints.load_config(folder))
         config = policy.config
         stats = {k: {"min": s.min.numpy(), "max": s.max.numpy()} for k, s in _scalers(policy).items()}
     else:
