@@ -241,8 +241,8 @@ def test_a_killed_sim_process_faults_the_episode_naming_the_simulated_rig(tmp_pa
     rig = Rig(RigConfig().with_backend("sim"), task="self_touch").connect()
     try:
         assert isinstance(rig.sim, SimRigProcess)  # the default: the world out of the recorder's process
-        pid = rig.sim.pid
-        assert pid is not None
+        pid, scratch = rig.sim.pid, rig.sim.scratch
+        assert pid is not None and os.path.isdir(scratch)
         settings = SessionSettings(
             episodes=1, episode_frames=200, baseline_s=0.2, fault_after_s=0.3, max_faults=1, quality=open_gate()
         )
@@ -274,6 +274,7 @@ def test_a_killed_sim_process_faults_the_episode_naming_the_simulated_rig(tmp_pa
         assert _gone(pid)
     finally:
         rig.disconnect()
+    assert not os.path.exists(scratch)  # the killed process's folder did not stay behind in the temp folder
 
 
 def test_the_in_process_simulated_rig_stays_available():

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import shutil
 import sys
 import time
 from typing import Any
@@ -77,6 +78,7 @@ class SimHost(ReaderHost):
             "calibration": rig.calibration,
             "leader_ids": rig.leader_ids,
             "channel": rig.channel,
+            "scratch": str(rig._tmp),
         }
 
     def stop(self) -> None:
@@ -203,6 +205,7 @@ class SimRigProcess:
         self.calibration: Any = None
         self.leader_ids: tuple[int, ...] = ()
         self.channel = ""
+        self.scratch = ""  # the rig's folder in the temp folder, which the world's process made
 
     # ----- lifecycle -----
     def start(self) -> SimRigProcess:
@@ -229,12 +232,15 @@ class SimRigProcess:
         self.calibration = info["calibration"]
         self.leader_ids = tuple(info["leader_ids"])
         self.channel = info["channel"]
+        self.scratch = str(info["scratch"])
         log.info("simulated rig running in the %s process (pid %s)", SIM_PROCESS_NAME, self._proc.pid)
         return self
 
     def stop(self) -> None:
         """Stop the world and its devices, and the process; idempotent."""
         self._proc.stop()
+        if self.scratch:  # the rig's folder (its CAN link's socket, calibration): gone too if the process was killed
+            shutil.rmtree(self.scratch, ignore_errors=True)
         if self._counts is not None:
             self._counts.close()
             self._counts = None
