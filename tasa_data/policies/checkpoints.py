@@ -32,12 +32,10 @@ def save_pretrained(directory: Path, policy: Any, preprocessor: Any, postprocess
 
 
 def load_config(directory: str | Path) -> Any:
-    """The policy config saved in `directory` (a pretrained_model folder), as `PreTrainedConfig.from_pretrained`
-    parses it, without the copy of config.json that lerobot 0.6.1 leaves in the temp folder on every load
-    (`NamedTemporaryFile(delete=False)`, never removed: a paper run left hundreds). Local folders only: the toolkit
-    never loads from the Hub. Pass the result as `from_pretrained(directory, config=...)`."""
-    import tempfile
-
+    """The policy config saved in `directory` (a pretrained_model folder), equal to what
+    `PreTrainedConfig.from_pretrained` returns, without the copy of config.json that lerobot 0.6.1 leaves in the temp
+    folder on every load (`NamedTemporaryFile(delete=False)`, never removed: a paper run left hundreds). Local folders
+    only: the toolkit never loads from the Hub. Pass the result as `from_pretrained(directory, config=...)`."""
     import draccus
     from lerobot.configs.policies import PreTrainedConfig
 
@@ -54,11 +52,7 @@ def load_config(directory: str | Path) -> Any:
         raise ValueError(
             f"policy type {policy_type!r} in {path} is not registered (known: {PreTrainedConfig.get_known_choices()})"
         ) from e
-    with tempfile.TemporaryDirectory(prefix="tasa-config-") as tmp:
-        copy = Path(tmp) / "config.json"
-        copy.write_text(json.dumps(config))
-        with draccus.config_type("json"):
-            return draccus.parse(config_cls, str(copy), args=[])
+    return draccus.decode(config_cls, config)  # what draccus.parse does with the file lerobot writes
 
 
 def save_checkpoint(

@@ -18,6 +18,7 @@ instead of failing (tests/conftest.py, `host_floor`).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -93,11 +94,13 @@ class HostFloor:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
-        self._lateness_ms = self._collect()
+        self._collect()
 
     def _collect(self) -> Any:
         """The child's lateness samples (ms), read once and the scratch file removed, so that a section whose
         figures are never asked for leaves nothing behind in the temp folder."""
+        if self._lateness_ms is not None:
+            return self._lateness_ms
         import numpy as np
 
         a = np.zeros(0)
@@ -107,11 +110,10 @@ class HostFloor:
             except (OSError, ValueError, EOFError):
                 a = np.zeros(0)  # the probe did not get to write (it was starved or killed)
             finally:
-                try:
+                with contextlib.suppress(OSError):
                     os.unlink(self._out)
-                except OSError:
-                    pass
                 self._out = None
+        self._lateness_ms = a
         return a
 
     def result(self) -> dict[str, Any]:
@@ -122,7 +124,7 @@ class HostFloor:
             return self._result
         import numpy as np
 
-        a = self._lateness_ms if self._lateness_ms is not None else self._collect()
+        a = self._collect()
         total_ms = max(float(a.size) * self.period_s * 1e3 + float(a.sum()), 1e-9)
         wall_s = max(self._t1 - self._t0, 1e-9)
         pressure = None

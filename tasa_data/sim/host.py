@@ -78,7 +78,7 @@ class SimHost(ReaderHost):
             "calibration": rig.calibration,
             "leader_ids": rig.leader_ids,
             "channel": rig.channel,
-            "scratch": str(rig._tmp),
+            "scratch": str(rig.scratch_dir),
         }
 
     def stop(self) -> None:

@@ -436,6 +436,11 @@ class SimRig:
             watchdog_s=_SIM_WATCHDOG_S, simulated=True, kp=kp, kd=kd,
         )  # fmt: skip
 
+    @property
+    def scratch_dir(self) -> Path:
+        """The rig's folder in the temp folder (the CAN link's socket, the leader's calibration); stop() removes it."""
+        return self._tmp
+
     def sim_follower_gains(self) -> tuple[float, float]:
         """(kp PWM/rad, kd PWM s/rad) for the driver on this rig: kp the world servo's stiffness in PWM counts, kd what
         the driver's 333 Hz loop carries stably (`_SIM_KD_PWM`)."""
