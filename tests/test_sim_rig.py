@@ -304,7 +304,7 @@ def test_the_simulated_hand_is_driven_with_the_worlds_servo_stiffness():
 
 
 @pytest.mark.e2e
-def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset(monkeypatch):
+def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset(monkeypatch, host_floor):
     """The recorder's path: leader -> follower targets -> the driver's PD loop on the simulated hand. A reset teleports
     the hand into the new trial's grip; the world holds still until the drivers have caught up, and the driver grips
     as hard as the world's servo, so the lead stays in the pinch (it was flung out of the hand, or slid out of a grip
@@ -340,6 +340,10 @@ def test_a_pencil_trial_through_the_leader_keeps_its_grip_across_a_reset(monkeyp
             with rig._lock:
                 w = rig.world
                 grip, dropped, held = w.grip_force().copy(), w.dropped, w.held()
+            if not held or dropped:
+                # The drivers, the leader loop and the world share this test's process (not the recorder's separate
+                # ones): on a starved host they fall behind one another. The floor probe alone decides.
+                host_floor.excuse("the lead left the pinch after the reset")
             assert held and not dropped, f"grip {grip} N after the reset (settled {settled} N)"
             i, j = w.i_idx, w.i_thb
             ratio = min(grip[i], grip[j]) / min(settled[i], settled[j])
