@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import pytest
 import torch
@@ -15,6 +16,17 @@ from tasa_data.policies import train_cli
 from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
 from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
 from tasa_data.policies.training import TrainingError
+
+
+@pytest.fixture(scope="module", autouse=True)
+def contained_temp_files(tmp_path_factory):
+    """lerobot 0.6.1's PreTrainedConfig.from_pretrained leaves a tmp*.json per load; this module calls it on
+    purpose (the stock route), so its temp files go to pytest's folder instead of the user's /tmp."""
+    folder = tmp_path_factory.mktemp("tempdir")
+    saved = tempfile.tempdir
+    tempfile.tempdir = str(folder)
+    yield folder
+    tempfile.tempdir = saved
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +112,7 @@ def test_motion_training_keeps_the_fcn_frozen_and_loads_back(dataset, trained, t
 def test_stock_lerobot_train_trains_the_plugin_and_its_checkpoint_loads(dataset, tmp_path):
     out = tmp_path / "lerobot_run"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
+    env["TMPDIR"] = tempfile.gettempdir()
     cmd = [
         os.path.join(os.path.dirname(sys.executable), "lerobot-train"),
         "--policy.discover_packages_path=tasa_data.policies",
