@@ -2,6 +2,7 @@
 
 import os
 import re
+import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
@@ -127,3 +128,13 @@ def host_floor() -> Iterator[FloorWatch]:
         yield watch
     finally:
         watch.stop()
+
+
+@pytest.fixture
+def stock_load_temp(tmp_path, monkeypatch) -> Iterator[None]:
+    """For a test that loads a policy through lerobot 0.6.1's own `from_pretrained`, which leaves a tmp*.json in
+    the temp folder per load: those files go to the test's folder, not the user's /tmp."""
+    folder = tmp_path / "stock-load-temp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    yield

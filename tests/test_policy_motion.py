@@ -189,7 +189,7 @@ def test_folded_tick_equals_the_module_path(st_paths, variant):
     torch.testing.assert_close(a, policy.select_action({"observation.state": q[:, 0], "observation.tactile": T[:, 0]}))
 
 
-def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path):
+def test_save_then_from_pretrained_is_self_contained(st_paths, tmp_path, stock_load_temp):
     st_copy = tmp_path / "st"
     shutil.copytree(st_paths["default"], st_copy)
     cfg = TasaMotionConfig(device="cpu", push_to_hub=False, variant="rt_ext", selftouch_path=str(st_copy))

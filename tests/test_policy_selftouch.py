@@ -142,7 +142,7 @@ def test_minmax_scaler_matches_lerobot_normaliser_and_round_trips(tmp_path):
     torch.testing.assert_close(out2["observation.tactile"], out["observation.tactile"])
 
 
-def test_save_then_from_pretrained_gives_identical_outputs(tmp_path):
+def test_save_then_from_pretrained_gives_identical_outputs(tmp_path, stock_load_temp):
     torch.manual_seed(3)
     stats = {
         "observation.tactile": {

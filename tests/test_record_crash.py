@@ -45,7 +45,9 @@ def _saved(root) -> int:
 
 def test_sigkill_loses_only_the_episode_in_progress(tmp_path, host_floor):
     root = tmp_path / "self_touch"
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
+    scratch = tmp_path / "t"  # the recorder's temp folder (short: the fake hand's socket path lives in it)
+    scratch.mkdir()
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1", "TMPDIR": str(scratch)}
     proc = subprocess.Popen(_cmd(root, 100), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
@@ -67,6 +69,12 @@ def test_sigkill_loses_only_the_episode_in_progress(tmp_path, host_floor):
             proc.wait(30)
         proc.stderr.close()
     saved_before = max(_saved(root), 0)  # may hold a torn last line: repair trims it
+    # The killed recorder's children see themselves orphaned and exit; the folders they served from go with them
+    # (torch's own compile cache may stay: it is a cache, not the recorder's).
+    deadline = time.monotonic() + 20
+    while (left := sorted(p.name for p in scratch.glob("tasa-*"))) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not left, f"the killed recorder left {left} in its temp folder"
 
     done = subprocess.run(_cmd(root, 1), env=env, capture_output=True, text=True, timeout=180)
     if done.returncode != 0:

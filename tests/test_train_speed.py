@@ -52,7 +52,7 @@ def test_settings_repeat_the_config_defaults_and_checks():
             training.SelftouchSettings(profile=get_profile("default"), **bad)
 
 
-def test_fresh_selftouch_run_reaches_its_first_step_without_lerobot(tmp_path):
+def test_fresh_selftouch_run_reaches_its_first_step_without_lerobot(tmp_path, stock_load_temp):
     root = write_dataset(tmp_path / "st", n_episodes=4, length=60, test_every=2)
     out = tmp_path / "run"
     code = f"""

@@ -10,7 +10,9 @@ whatever the recorder's threads do.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -108,6 +110,10 @@ class SimulatedHandHost(ReaderHost):
         if self._link is not None:
             self._link.shutdown()
             self._link = None
+        # The recorder made a folder for this socket alone; when the recorder was killed, its own cleanup never
+        # ran, so the hand's process (which outlives it until it sees itself orphaned) removes the folder, if empty.
+        with contextlib.suppress(OSError):
+            os.rmdir(os.path.dirname(self.socket_path))
 
     def error(self) -> BaseException | None:
         return None
