@@ -17,16 +17,8 @@ from tasa_data.policies.modeling_tasa_motion import TasaMotionPolicy
 from tasa_data.policies.modeling_tasa_selftouch import TasaSelftouchPolicy
 from tasa_data.policies.training import TrainingError
 
-
-@pytest.fixture(scope="module", autouse=True)
-def contained_temp_files(tmp_path_factory):
-    """lerobot 0.6.1's PreTrainedConfig.from_pretrained leaves a tmp*.json per load; this module calls it on
-    purpose (the stock route), so its temp files go to pytest's folder instead of the user's /tmp."""
-    folder = tmp_path_factory.mktemp("tempdir")
-    saved = tempfile.tempdir
-    tempfile.tempdir = str(folder)
-    yield folder
-    tempfile.tempdir = saved
+# This module loads through lerobot's stock from_pretrained on purpose: its temp files stay in each test's folder.
+pytestmark = pytest.mark.usefixtures("stock_load_temp")
 
 
 @pytest.fixture(scope="module")
