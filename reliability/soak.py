@@ -118,15 +118,20 @@ class _Monitor:
         self._thread.join(5)
 
 
-def _fault_params(kind: str, rng: random.Random, fault_after_s: float, watchdog_s: float) -> dict:
+def _fault_params(kind: str, rng: random.Random, fault_after_s: float, watchdog_s: float, nth: int = 0) -> dict:
+    """The injected fault's parameters; `nth` counts the earlier faults of this kind in the soak."""
     if kind == "xela_stall":
         return {"duration_s": rng.choice((0.2 * fault_after_s, 2 * fault_after_s, 4 * fault_after_s))}
     if kind == "xela_kill":
         return {"duration_s": rng.uniform(0.5, 2.0)}
     if kind in ("leader_drop", "leader_corrupt"):
         return {"duration_s": rng.uniform(1.0, 3.0), "rate": rng.choice((0.05, 0.3, 0.9))}
-    if kind == "allegro_stop":  # short stops ride through; longer than the watchdog must turn torque off
-        return {"duration_s": rng.choice((0.3 * watchdog_s, watchdog_s + rng.uniform(0.3, 1.0)))}
+    if kind == "allegro_stop":
+        # Short stops ride through; longer than the watchdog must turn torque off. They alternate, long first, so
+        # every soak with an Allegro stop measures the torque-off time (with a seeded coin flip the 10-minute soak
+        # drew five short stops and measured none).
+        long_s = watchdog_s + rng.uniform(0.3, 1.0)
+        return {"duration_s": long_s if nth % 2 == 0 else 0.3 * watchdog_s}
     if kind == "disk_full":
         return {"duration_s": rng.uniform(2.0, 4.0)}
     return {}
@@ -184,7 +189,7 @@ def run_session(
                 control.request_quit()
                 break
             kind = rng.choice(args.faults)
-            params = _fault_params(kind, rng, args.fault_after_s, watchdog_s)
+            params = _fault_params(kind, rng, args.fault_after_s, watchdog_s, nth=totals["injected"][kind])
             err_before = rig.hand.health().get("error_frames", 0)
             ev = faults.inject(kind, **params)
             events.append((len(session.results), kind, params))

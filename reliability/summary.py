@@ -52,7 +52,11 @@ def reliability_rows(results: Path = RESULTS) -> list[dict]:
             add("soak", f"aborted by {kind}", n, "episodes")
         add("soak", "episodes saved", soak["episodes_saved"], "episodes")
         add("soak", "saved episodes lost", soak["saved_episodes_lost"], "episodes", "0")
-        add("soak", "torque off after stream stop (max)", soak["torque_off_s_max"] or 0.0, "s", "<= watchdog")
+        off_s = soak["torque_off_s_max"]
+        if off_s is None:  # no stream stop past the watchdog in that soak: nothing was measured, not 0 s
+            add("soak", "torque off after stream stop (max)", "not measured", "", "no stop past the watchdog")
+        else:
+            add("soak", "torque off after stream stop (max)", float(off_s), "s", "<= watchdog")
         add("soak", "torque off missed", soak["torque_off_missed"], "", "0")
         add("soak", "max |PWM| received", soak["max_abs_pwm"], "PWM", "<= per-joint cap")
         add("soak", "RSS growth, second half", float(soak["rss_growth_mb_second_half"] or 0.0), "MB", "bounded")
