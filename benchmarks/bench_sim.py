@@ -4,7 +4,8 @@ sensor-noise ceiling, the pencil angle probe, the expert's success per training 
   python benchmarks/bench_sim.py --part=generate --workers=2     # tasa-sim generate of 200 x 400, then the ceiling
   python benchmarks/bench_sim.py --part=expert --trials=10       # expert (DART) success per training cell
   python benchmarks/bench_sim.py --part=probe                    # pencil angle probe (first 2 s)
-  python benchmarks/bench_sim.py --part=rig                      # SimRig: simulated s per CPU s of the world
+  python benchmarks/bench_sim.py --part=rig                      # SimRig: simulated s per CPU s of the world, and
+                                                                 # each thread's CPU (the fakes' and the drivers')
 
 Wall times depend on the machine's load (print `uptime` beside them); CPU times are one process's.
 """
@@ -12,8 +13,10 @@ Wall times depend on the machine's load (print `uptime` beside them); CPU times 
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -141,6 +144,21 @@ def part_probe(args, figures) -> None:
             figures.append((f"probe {task} {axis}: {name}", acc, "accuracy", ">= 0.8" if task == "pencil" else ""))
 
 
+def _thread_cpu() -> dict[str, float]:
+    """CPU s of each live thread of this process, by name (websockets' `Thread-N (fn)` as fn; one name's summed)."""
+    out: dict[str, float] = {}
+    for th in threading.enumerate():
+        if th.ident is None:
+            continue
+        try:
+            cpu = time.clock_gettime(time.pthread_getcpuclockid(th.ident))
+        except (OSError, AttributeError):  # it ended meanwhile, or the platform has no per-thread clock
+            continue
+        name = re.sub(r"^Thread-\d+ \((.*)\)$", r"\1", th.name)
+        out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
 def part_rig(args, figures) -> None:
     from tasa_data.drivers.allegro.driver import AllegroHand
     from tasa_data.drivers.dynamixel.driver import DynamixelLeader
@@ -156,18 +174,26 @@ def part_rig(args, figures) -> None:
                 # A fresh trial once the hand's PD loop runs, as the recorder starts each episode: the grip built with
                 # the rig went limp while no driver commanded the hand.
                 rig.reset_episode(seed=3)
-                t0 = time.monotonic()
+                cpu0, t0 = _thread_cpu(), time.monotonic()
                 while time.monotonic() - t0 < dur:
                     ft = leader.follower_targets()
                     if ft is not None:
                         hand.set_targets(ft[0])
                     time.sleep(0.01)
+                cpu1, wall = _thread_cpu(), time.monotonic() - t0
                 st = rig.stats()
                 figures.append((f"SimRig {task}: simulated / wall", st["sim_s"] / st["wall_s"], "", "~1 (real time)"))
                 figures.append((f"SimRig {task}: real-time factor (sim s per world CPU s)", st["realtime_factor"],
                                 "x", ">= 3"))  # fmt: skip
                 if task != "self_touch":
                     figures.append((f"SimRig {task}: expert at the leader succeeded", str(rig.success()), "", ""))
+                # Where the CPU goes, thread by thread: the world's (allegro-sim steps it, sim-world reads it out and
+                # runs the expert), the fakes' wire work (xela-fake-*, sock_handler, sim-leader) and the drivers
+                # reading them here (leader-reader, allegro-pd's host side, xela-client, recv_events: both ends').
+                used = {k: v - cpu0.get(k, 0.0) for k, v in cpu1.items()}
+                for name, cpu in sorted(used.items(), key=lambda kv: -kv[1]):
+                    if cpu >= 0.005 * wall:
+                        figures.append((f"SimRig {task}: thread {name}", 100.0 * cpu / wall, "% of a core", ""))
 
 
 def main() -> None:
