@@ -58,8 +58,9 @@ log = logging.getLogger(__name__)
 _PLAN_CHUNK_S = 60.0  # the operator plans this much ahead at a time
 _PLAN_AHEAD_S = 20.0  # and starts the next chunk when less than this is left
 _LEADER_BAUD = 1_000_000
-# The sim-leader thread renews the shared leader counts when the operator's target moves: at once when the expert
-# sets one (the world loop, 100 Hz), just after each plan step's boundary for a scripted plan, and at least this often.
+# The shared leader counts are renewed when the operator's target moves: by the world loop itself when the expert sets
+# one (100 Hz); by the sim-leader thread just after each plan step's boundary for a scripted plan, at once after a reset
+# or toggle, and at least this often.
 _LEADER_IDLE_S = 0.05
 _LEADER_COUNTS_SLOT = "leader_counts"
 _SIM_WATCHDOG_S = 1.0
@@ -107,7 +108,8 @@ class SimRig:
         self._link_bus: CanLinkBus | None = None
         self._operator_enabled = True
         self._counts_key: bytes | None = None  # the target whose leader counts are cached (_leader_counts)
-        self._target_moved = threading.Event()  # the expert set a new target, or a reset or toggle changed it
+        self._target_moved = threading.Event()  # a reset or toggle changed the target (the expert publishes its own)
+        self._counts_lock = threading.Lock()  # one target at a time into the leader's counts board
         self._counts_cache: list[int] = []
         self._hold_until = 0.0  # monotonic s: the world holds still until then after a reset (reset_episode)
         self._started = False
@@ -238,9 +240,11 @@ class SimRig:
                 obs = self.world.observe()
                 if self._expert is not None and self._operator_enabled and time.monotonic() >= self._hold_until:
                     target = self._expert.command()
-                    with self._plan_lock:
-                        self._target = target
-                    self._target_moved.set()
+                    with self._counts_lock:
+                        with self._plan_lock:
+                            self._target = target
+                        if self._counts_board is not None:  # the counts from here: no sim-leader wake-up a command
+                            self._publish_leader_counts()
                 self._raw = obs.raw
                 self._gt = self._ground_truth_of(obs)
                 self._gt_history.append(self._gt)
@@ -260,13 +264,20 @@ class SimRig:
         board = self._counts_board
         while not self._stop.is_set():
             self._target_moved.clear()  # before the read: a target set meanwhile wakes the wait below at once
-            counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
-            board.publish(self._counts_slot, counts, time.monotonic_ns())
+            with self._counts_lock:
+                self._publish_leader_counts(board)
             self._target_moved.wait(self._until_next_target())
+
+    def _publish_leader_counts(self, board: Any = None) -> None:
+        """The operator's current target as leader counts into the board (`_counts_lock` held: the world loop, which
+        publishes each expert target itself, and the sim-leader thread never store an older target over a newer)."""
+        board = self._counts_board if board is None else board
+        counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
+        board.publish(self._counts_slot, counts, time.monotonic_ns())
 
     def _until_next_target(self) -> float:
         """How long the leader's counts hold (s): to just after the scripted plan's next step, or `_LEADER_IDLE_S`
-        where the expert sets each target (it then wakes the sim-leader thread itself)."""
+        where the expert sets each target (the world loop then publishes each one itself)."""
         if self._expert is not None or not self._operator_enabled:
             return _LEADER_IDLE_S
         hz = self.preset.command_hz

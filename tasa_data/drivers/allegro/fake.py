@@ -65,6 +65,11 @@ class ReceivedFrame:
     is_error: bool
 
 
+def _received_frame(t_ns: int, msg: can.Message, data: bytes) -> ReceivedFrame:
+    msg_id, dev = proto.split_wire_id(msg.arbitration_id)
+    return ReceivedFrame(t_ns, msg.arbitration_id, msg_id, dev, data, msg.dlc, msg.is_remote_frame, msg.is_error_frame)
+
+
 class SimulatedAllegro:
     """An Allegro V4 on `channel` (python-can `interface`, "virtual" by default) driven by its own thread."""
 
@@ -126,7 +131,9 @@ class SimulatedAllegro:
         self._bus = bus
         self._own_bus = bus is None
         self._lock = threading.Lock()  # guards q/qd/pwm and the log against readers
-        self._log: collections.deque[ReceivedFrame] = collections.deque(maxlen=log_maxlen)
+        # What arrived, as (wire ns, message, payload) tuples: a ReceivedFrame is built only when the log is read
+        # (1,332 frames a second arrive while the PD loop runs, and a test or the soak reads a few of them).
+        self._log: collections.deque[tuple[int, can.Message, bytes]] = collections.deque(maxlen=log_maxlen)
         self._servo_on = False
         self._period_ms = 0
         self._paused = False
@@ -232,7 +239,8 @@ class SimulatedAllegro:
     # ----- the received log -----
     def received(self) -> list[ReceivedFrame]:
         with self._lock:
-            return list(self._log)
+            entries = list(self._log)
+        return [_received_frame(*e) for e in entries]
 
     def clear_received(self) -> None:
         with self._lock:
@@ -241,9 +249,9 @@ class SimulatedAllegro:
     def take_received(self) -> list[ReceivedFrame]:
         """The received log, emptied in the same step: a frame that arrives meanwhile is kept for the next call."""
         with self._lock:
-            out = list(self._log)
+            entries = list(self._log)
             self._log.clear()
-        return out
+        return [_received_frame(*e) for e in entries]
 
     def received_pwm(self) -> list[tuple[int, int, tuple[int, ...]]]:
         """(receive ns, finger, 4 PWM values) of every well-formed SET_TORQUE frame received."""
@@ -346,18 +354,7 @@ class SimulatedAllegro:
             if 0.0 < lag_s < 10.0:
                 t_ns -= int(lag_s * 1e9)
         with self._lock:
-            self._log.append(
-                ReceivedFrame(
-                    timestamp_ns=t_ns,
-                    arbitration_id=msg.arbitration_id,
-                    msg_id=msg_id,
-                    device_id=dev,
-                    data=data,
-                    dlc=msg.dlc,
-                    is_remote=msg.is_remote_frame,
-                    is_error=msg.is_error_frame,
-                )
-            )
+            self._log.append((t_ns, msg, data))
         if msg.is_error_frame or dev != self.device_id:
             return
         if msg.is_remote_frame:
@@ -391,6 +388,14 @@ class SimulatedAllegro:
             self._servo_on = False
             with self._lock:
                 self._pwm[:] = 0.0
+
+    def _drain(self, bus: can.BusABC, most: int = 64) -> None:
+        """Handle the frames waiting in the queue now (at most `most`), without waiting for more."""
+        for _ in range(most):
+            msg = bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self._handle(msg, time.monotonic())
 
     def _run(self) -> None:
         try:
@@ -428,13 +433,16 @@ class SimulatedAllegro:
                     self.poses_sent.set()
                     next_t += period
                     if behind >= 1:  # read the torques answering the backlog, so neither queue fills up
-                        for _ in range(64):
-                            msg = bus.recv(timeout=0.0)
-                            if msg is None:
-                                break
-                            self._handle(msg, time.monotonic())
+                        self._drain(bus)
                     continue
                 timeout = next_t - now
+                if self._dyn is not None:
+                    # An outside world steps only when the poses go out, under the PWM then: the torques answering
+                    # this set can wait in the queue until that instant, read in one go (one wake-up a period, not
+                    # two; the same PWM reaches the world).
+                    self._stop.wait(timeout)
+                    self._drain(bus)
+                    continue
             else:
                 next_t = None
                 timeout = 0.01
