@@ -203,6 +203,7 @@ def _record_pass(
         "hog_ms": list(hog.held_ms) if isinstance(hog, GilHog) else [],
         "hand_hz": None if hand0 is None or hand1 is None else (hand1[0] - hand0[0]) / max(hand1[1] - hand0[1], 1e-9),
         "sim_cpu_pct": _sim_cpu_pct(hand0, hand1),
+        "sim_ctx_per_s": _sim_ctx_per_s(hand0, hand1),
     }
 
 
@@ -213,16 +214,24 @@ def _sim_cpu_pct(a: tuple | None, b: tuple | None) -> float | None:
     return 100.0 * (b[2] - a[2]) / max(b[1] - a[1], 1e-9)
 
 
-def _hand_sets(rig) -> tuple[int, float, float | None] | None:
-    """(position sets the simulated hand has sent, monotonic s, the sim-world process's CPU s or None where the world
-    runs in this process) on the sim rig; else None."""
+def _sim_ctx_per_s(a: tuple | None, b: tuple | None) -> float | None:
+    """The sim-world process's context switches per second over the pass: a steadier measure of its wake-ups than
+    its CPU share on a host whose speed varies."""
+    if a is None or b is None or a[3] is None or b[3] is None:
+        return None
+    return (b[3] - a[3]) / max(b[1] - a[1], 1e-9)
+
+
+def _hand_sets(rig) -> tuple[int, float, float | None, float | None] | None:
+    """(position sets the simulated hand has sent, monotonic s, the sim-world process's CPU s and context switches, each
+    None where the world runs in this process) on the sim rig; else None."""
     sim = rig.sim
     if sim is None:
         return None
     st = sim.stats()  # the sim-world process's stats carry the hand's stream figures and its CPU
     if "pose_sets_sent" not in st:
         st = sim.allegro.stream_stats()  # the world's threads in this process
-    return int(st["pose_sets_sent"]), time.monotonic(), st.get("process_cpu_s")
+    return int(st["pose_sets_sent"]), time.monotonic(), st.get("process_cpu_s"), st.get("process_ctx_switches")
 
 
 def _p99(a: np.ndarray) -> float:
@@ -263,6 +272,8 @@ def _pass_figures(p: dict) -> list[tuple]:
     if p.get("sim_cpu_pct") is not None:
         figures.append((f"[{tag}] sim-world process CPU", p["sim_cpu_pct"], "% of a core",
                         "the MuJoCo world and the three fakes; 3x headroom on one core: <= 33 %"))  # fmt: skip
+    if p.get("sim_ctx_per_s") is not None:
+        figures.append((f"[{tag}] sim-world context switches", p["sim_ctx_per_s"], "/s", "its threads' wake-ups"))
     if p["hog_ms"]:
         h = p["hog_ms"]
         figures.append((f"[{tag}] GIL held by the hog, median", float(np.median(h)), "ms", f"{len(h)} times"))

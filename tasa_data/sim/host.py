@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import resource
 import shutil
 import sys
 import time
@@ -119,6 +120,8 @@ class SimHost(ReaderHost):
         st = dict(self.rig.stats())
         st.update(self.rig.allegro.stream_stats())
         st["process_cpu_s"] = time.process_time()  # the whole sim-world process: the world and the fakes' wire work
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        st["process_ctx_switches"] = float(ru.ru_nvcsw + ru.ru_nivcsw)  # its threads' wake-ups and preemptions so far
         return st
 
     def _part(self, part: str) -> Any:
