@@ -238,17 +238,19 @@ class SimRig:
             c0 = time.thread_time()
             with self._lock:
                 obs = self.world.observe()
-                if self._expert is not None and self._operator_enabled and time.monotonic() >= self._hold_until:
-                    target = self._expert.command()
-                    with self._counts_lock:
-                        with self._plan_lock:
-                            self._target = target
-                        if self._counts_board is not None:  # the counts from here: no sim-leader wake-up a command
-                            self._publish_leader_counts()
+                expert = self._expert
+                moved = expert is not None and self._operator_enabled and time.monotonic() >= self._hold_until
+                if expert is not None and moved:
+                    target = expert.command()
+                    with self._plan_lock:
+                        self._target = target
                 self._raw = obs.raw
                 self._gt = self._ground_truth_of(obs)
                 self._gt_history.append(self._gt)
                 self._cpu_s += time.thread_time() - c0
+            board = self._counts_board
+            if moved and board is not None:  # off the world's lock, which the hand's period waits for
+                self._publish_leader_counts(board)  # from here: no sim-leader wake-up a command
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -0.5:  # far behind (a loaded host): skip ahead instead of bursting
@@ -264,16 +266,16 @@ class SimRig:
         board = self._counts_board
         while not self._stop.is_set():
             self._target_moved.clear()  # before the read: a target set meanwhile wakes the wait below at once
-            with self._counts_lock:
-                self._publish_leader_counts(board)
+            self._publish_leader_counts(board)
             self._target_moved.wait(self._until_next_target())
 
-    def _publish_leader_counts(self, board: Any = None) -> None:
-        """The operator's current target as leader counts into the board (`_counts_lock` held: the world loop, which
-        publishes each expert target itself, and the sim-leader thread never store an older target over a newer)."""
-        board = self._counts_board if board is None else board
-        counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
-        board.publish(self._counts_slot, counts, time.monotonic_ns())
+    def _publish_leader_counts(self, board: Any) -> None:
+        """The operator's target now as leader counts into the board. The target is read and published under one lock,
+        so of the world loop (which publishes after each expert target it sets) and the sim-leader thread, the last to
+        publish stores the newest target."""
+        with self._counts_lock:
+            counts = np.asarray(self._leader_counts(time.monotonic()), dtype=np.int64)
+            board.publish(self._counts_slot, counts, time.monotonic_ns())
 
     def _until_next_target(self) -> float:
         """How long the leader's counts hold (s): to just after the scripted plan's next step, or `_LEADER_IDLE_S`
